@@ -37,7 +37,8 @@ def list_executables(prefix: str, package: str) -> list[str]:
     return sorted(
         name
         for name in os.listdir(folder)
-        if os.path.isfile(os.path.join(folder, name)) and os.access(os.path.join(folder, name), os.X_OK)
+        if os.path.isfile(os.path.join(folder, name))
+        and os.access(os.path.join(folder, name), os.X_OK)
     )
 
 

@@ -10,12 +10,11 @@ import numpy as np
 import pytest
 
 rclpy = pytest.importorskip("rclpy")
+from contract_samples import assert_msgs_equal, sample_messages  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 
 from cosfly_msgs.msg import EpisodeStatus, TargetTruth, TrackerOutput, WaypointDelta  # noqa: E402
 from cosfly_msgs.srv import ResetEpisode  # noqa: E402
-
-from contract_samples import assert_msgs_equal, sample_messages  # noqa: E402
 
 PEER = Path(__file__).with_name("echo_peer.py")
 
@@ -51,9 +50,7 @@ def test_every_message_round_trips_between_processes(echo_peer, ros_node):
         )
     # Wait until the peer's subscriptions and echo publishers have matched ours.
     assert ros_node.spin_until(
-        lambda: all(
-            p.get_subscription_count() > 0 for p in publishers.values()
-        ), timeout=20
+        lambda: all(p.get_subscription_count() > 0 for p in publishers.values()), timeout=20
     ), "the echo peer never subscribed"
     for msg_type in topics:
         assert ros_node.spin_until(
@@ -68,7 +65,9 @@ def test_every_message_round_trips_between_processes(echo_peer, ros_node):
             publishers[type(msg)].publish(msg)
 
     publish_all()
-    assert ros_node.spin_until(all_echoed, timeout=20), f"echoes: { {t.__name__: len(v) for t, v in received.items()} }"
+    assert ros_node.spin_until(all_echoed, timeout=20), (
+        f"echoes: { {t.__name__: len(v) for t, v in received.items()} }"
+    )
     for msg in samples:
         assert_msgs_equal(msg, received[type(msg)][0])
 
@@ -76,7 +75,9 @@ def test_every_message_round_trips_between_processes(echo_peer, ros_node):
 def test_reset_service_round_trips_between_processes(echo_peer, ros_node):
     client = ros_node.create_client(ResetEpisode, "/rt/reset")
     assert ros_node.spin_until(lambda: client.service_is_ready(), timeout=20)
-    request = ResetEpisode.Request(suite="unseen-test", episode_id="unseen-test-0042", seed=4294967295)
+    request = ResetEpisode.Request(
+        suite="unseen-test", episode_id="unseen-test-0042", seed=4294967295
+    )
     future = client.call_async(request)
     assert ros_node.spin_until(future.done, timeout=20)
     response = future.result()
@@ -93,5 +94,9 @@ def test_samples_fill_every_field_with_non_default_values():
             if field == "header":
                 continue
             value, empty = getattr(msg, field), getattr(default, field)
-            same = np.array_equal(np.asarray(value), np.asarray(empty)) if not hasattr(value, "get_fields_and_field_types") else value == empty
+            same = (
+                np.array_equal(np.asarray(value), np.asarray(empty))
+                if not hasattr(value, "get_fields_and_field_types")
+                else value == empty
+            )
             assert not same, f"{type(msg).__name__}.{field} is left at its default"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+from pathlib import Path
 import subprocess
 
 import pytest
@@ -20,7 +21,9 @@ def test_tracker_help_resolves_through_the_ament_index():
     prefix = next(
         p
         for p in os.environ["AMENT_PREFIX_PATH"].split(os.pathsep)
-        if os.path.isfile(os.path.join(p, "share/ament_index/resource_index/packages/cosfly_policy"))
+        if os.path.isfile(
+            os.path.join(p, "share/ament_index/resource_index/packages/cosfly_policy")
+        )
     )
     assert os.access(os.path.join(prefix, "lib", "cosfly_policy", "tracker"), os.X_OK)
 
@@ -36,7 +39,7 @@ def test_unknown_package_and_executable_are_reported():
 
 def test_other_verbs_say_they_are_unavailable():
     ros2 = shutil.which("ros2")
-    if ros2 and "ros2cli is not on PyPI" not in open(ros2, errors="replace").read():
+    if ros2 and "ros2cli is not on PyPI" not in Path(ros2).read_text(errors="replace"):
         pytest.skip("a full ros2cli is installed; its verbs are real")
     result = _ros2("topic", "list")
     assert result.returncode != 0

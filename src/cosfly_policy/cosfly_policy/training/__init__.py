@@ -1,0 +1,1 @@
+"""The training recipe: data from expert rollouts, windows and buckets, the training stages."""
