@@ -14,6 +14,7 @@
   <exec_depend>nav_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>cosfly_msgs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -126,7 +126,14 @@ class CurriculumSampler:
         self, buckets: list[str], weights: CurriculumWeights = CurriculumWeights(), seed: int = 0
     ):
         self.probabilities = curriculum_probabilities(buckets, weights)
+        self.seed = seed
         self.rng = np.random.default_rng(seed)
 
     def sample(self, n: int) -> np.ndarray:
         return self.rng.choice(len(self.probabilities), size=n, p=self.probabilities)
+
+    def sample_at(self, step: int, n: int) -> np.ndarray:
+        """The ``n`` draws of training step ``step``: a pure function of (seed, step), so a
+        resumed run and every data-parallel rank draw the same global batch."""
+        rng = np.random.default_rng([self.seed, step])
+        return rng.choice(len(self.probabilities), size=n, p=self.probabilities)

@@ -1,0 +1,142 @@
+"""CosFly-VLA checkpoints: a directory with ``model.safetensors`` (weights) and
+``config.json`` (format name and version, the model config, the action normaliser, the
+tokenizer's vocabulary hash and free-form metadata such as the training stage).
+
+Loading checks, in order, and raises ``CheckpointError`` with a clear message: the files
+exist and parse (a truncated or corrupt file is named as such), the format and version,
+the config against an expected one (naming every differing field), the tokenizer hash, and
+the weights' names and shapes against the model built from the stored config.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig, config_differences
+from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
+from cosfly_policy.models.cosfly_vla.processing import ActionNormaliser
+
+FORMAT = "cosfly-vla"
+FORMAT_VERSION = 1
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used, with the reason."""
+
+
+def _tokenizer_hash(config: CosFlyVLAConfig) -> str | None:
+    if config.backbone.kind != "tinyvl":
+        return None
+    from cosfly_policy.models.cosfly_vla.tokenizer import VOCAB_HASH
+
+    return VOCAB_HASH
+
+
+def save_checkpoint(model: CosFlyVLA, path: str | Path, metadata: dict[str, Any] | None = None):
+    """Write ``path/model.safetensors`` and ``path/config.json``; returns the directory."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    save_file(
+        state,
+        str(path / WEIGHTS_FILE),
+        metadata={"format": FORMAT, "format_version": str(FORMAT_VERSION)},
+    )
+    doc = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "config": model.config.to_dict(),
+        "normaliser": model.normaliser.to_dict(),
+        "tokenizer": _tokenizer_hash(model.config),
+        "metadata": metadata or {},
+    }
+    tmp = path / (CONFIG_FILE + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2, sort_keys=True))
+    tmp.replace(path / CONFIG_FILE)  # atomic: a reader never sees half a config
+    return path
+
+
+def _directory(path: str | Path) -> Path:
+    path = Path(path)
+    if path.is_file() and path.name in (WEIGHTS_FILE, CONFIG_FILE):
+        path = path.parent
+    if not path.is_dir():
+        raise CheckpointError(f"checkpoint {path}: no such directory")
+    for name in (WEIGHTS_FILE, CONFIG_FILE):
+        if not (path / name).is_file():
+            raise CheckpointError(f"checkpoint {path}: missing {name}")
+    return path
+
+
+def read_checkpoint_config(path: str | Path) -> tuple[CosFlyVLAConfig, dict[str, Any]]:
+    """The stored config and the whole config.json document."""
+    path = _directory(path)
+    try:
+        doc = json.loads((path / CONFIG_FILE).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{path / CONFIG_FILE}: truncated or corrupt JSON ({exc})") from exc
+    if doc.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a {FORMAT} checkpoint (format {doc.get('format')!r})")
+    if doc.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path}: format version {doc.get('format_version')!r}, this code reads "
+            f"{FORMAT_VERSION}"
+        )
+    try:
+        config = CosFlyVLAConfig.from_dict(doc["config"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: bad config ({exc})") from exc
+    return config, doc
+
+
+def load_checkpoint(
+    path: str | Path,
+    expected: CosFlyVLAConfig | None = None,
+    device: str | torch.device = "cpu",
+) -> CosFlyVLA:
+    """Build the model of the stored config and load its weights.
+
+    ``expected``: the config the caller means to run; any differing field fails loudly."""
+    path = _directory(path)
+    config, doc = read_checkpoint_config(path)
+    if expected is not None:
+        diffs = config_differences(config.to_dict(), expected.to_dict())
+        if diffs:
+            raise CheckpointError(
+                f"{path}: checkpoint config differs from the expected one in "
+                f"{len(diffs)} field(s) (checkpoint vs expected): " + "; ".join(diffs)
+            )
+    if doc.get("tokenizer") != _tokenizer_hash(config):
+        raise CheckpointError(
+            f"{path}: tokenizer vocabulary {doc.get('tokenizer')!r} differs from this "
+            f"code's {_tokenizer_hash(config)!r}"
+        )
+    try:
+        state = load_file(str(path / WEIGHTS_FILE))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(
+            f"{path / WEIGHTS_FILE}: truncated or corrupt safetensors file ({exc})"
+        ) from exc
+    model = CosFlyVLA(config)
+    own = model.state_dict()
+    missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
+    if missing or unexpected:
+        raise CheckpointError(
+            f"{path}: weights do not match the config: missing {missing[:5]}, "
+            f"unexpected {unexpected[:5]}"
+        )
+    bad = [f"{k}: {tuple(state[k].shape)} vs {tuple(v.shape)}" for k, v in own.items()
+           if state[k].shape != v.shape]  # fmt: skip
+    if bad:
+        raise CheckpointError(f"{path}: weight shapes differ: " + "; ".join(bad[:5]))
+    model.load_state_dict(state)
+    model.normaliser = ActionNormaliser.from_dict(doc["normaliser"])
+    return model.to(device)

@@ -1,0 +1,158 @@
+"""CosFlyVLA: backbone -> Pick -> connectors -> action expert, box and visibility heads.
+
+``forward(inputs, targets)`` returns the SFT losses (losses.LossOutput);
+``sample(inputs)`` answers a batch of decisions in model units (ModelOutput). Wire units
+stay outside: processing.py converts in both directions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from cosfly_policy.models.cosfly_vla.action_expert import ActionExpert
+from cosfly_policy.models.cosfly_vla.backbone import (
+    BackboneInputs,
+    BackboneOutput,
+    TextBatch,
+    build_backbone,
+)
+from cosfly_policy.models.cosfly_vla.configuration import META_QUERY_KINDS, CosFlyVLAConfig
+from cosfly_policy.models.cosfly_vla.connector import Connector
+from cosfly_policy.models.cosfly_vla.heads import BoxHead, VisibilityHead
+from cosfly_policy.models.cosfly_vla.losses import (
+    LossOutput,
+    box_loss,
+    flow_matching_loss,
+    lm_loss,
+    total_loss,
+    visibility_loss,
+)
+from cosfly_policy.models.cosfly_vla.pick import gather_positions
+from cosfly_policy.models.cosfly_vla.processing import ActionNormaliser, ModelInputs, Targets
+
+
+@dataclass
+class ModelOutput:
+    """Answers of a batch in model units."""
+
+    box: torch.Tensor  # (B, 4) b/1000 in [0, 1]
+    visibility: torch.Tensor  # (B,) probability
+    chunk: torch.Tensor  # (B, H_a, 4) normalised action chunk
+    think_ids: list[list[int]] | None = None  # generated traces, when asked for
+
+
+class CosFlyVLA(nn.Module):
+    def __init__(self, config: CosFlyVLAConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.backbone = build_backbone(config)
+        d, dc = self.backbone.hidden_size, config.connector.out_size
+        self.connectors = nn.ModuleDict(
+            {k: Connector(d, config.connector) for k in META_QUERY_KINDS}
+        )
+        self.action_expert = ActionExpert(dc, config.action_expert)
+        self.box_head = BoxHead(dc, config.heads.hidden_size)
+        self.vis_head = VisibilityHead(dc, config.heads.hidden_size)
+        self.normaliser = ActionNormaliser(config.scales.as_tuple())
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def backbone_inputs(
+        self,
+        inputs: ModelInputs,
+        thinks: Sequence[str | None] | None = None,
+        think_ids: Sequence[Sequence[int]] | None = None,
+    ) -> BackboneInputs:
+        """Tokenize with the backbone's tokenizer; ``think_ids`` (already tokenized traces,
+        e.g. generated ones) take precedence over ``thinks`` (strings)."""
+        text = self.backbone.tokenize(inputs.prompt, thinks, inputs.state_text)
+        if think_ids is not None:
+            text = _with_think_ids(text, think_ids, self.backbone.pad_id)
+        inputs = inputs.to(self.device)
+        return BackboneInputs(
+            inputs.frames, inputs.crop, inputs.crop_box, inputs.state, inputs.state_text,
+            text.to(self.device),
+        )  # fmt: skip
+
+    def encode(self, binputs: BackboneInputs) -> tuple[dict[str, torch.Tensor], BackboneOutput]:
+        """-> connector outputs z^(tau) {"act": (B, M_a, D), "box": ..., "vis": ...}."""
+        out = self.backbone(binputs)
+        z = {
+            kind: self.connectors[kind](gather_positions(out.hidden, out.span_positions[kind]))
+            for kind in META_QUERY_KINDS
+        }
+        return z, out
+
+    def forward(
+        self, inputs: ModelInputs, targets: Targets, generator: torch.Generator | None = None
+    ) -> LossOutput:
+        binputs = self.backbone_inputs(inputs, targets.think)
+        z, out = self.encode(binputs)
+        dev = self.device
+        condition = self.action_expert.condition(z["act"])
+        act = flow_matching_loss(
+            lambda x, t: self.action_expert.velocity(x, t, condition),
+            targets.chunk.to(dev),
+            generator,
+        )
+        lam = self.config.loss
+        box = box_loss(self.box_head(z["box"]), targets.box.to(dev), lam.box_l1, lam.giou)
+        vis = visibility_loss(self.vis_head(z["vis"]), targets.visible.to(dev))
+        return total_loss(
+            act, box, targets.box_valid.to(dev), vis, targets.weight.to(dev),
+            self.think_lm_loss(out), self.config.loss,
+        )  # fmt: skip
+
+    def think_lm_loss(self, out: BackboneOutput) -> torch.Tensor:
+        """Next-token loss on the think block, masked off the meta-query positions: the
+        backbone's think_mask already excludes them; every span slot and boundary token is
+        dropped again here, whatever the backbone, so control supervision never flows
+        through the LM head."""
+        meta = torch.zeros_like(out.think_mask)
+        for kind, positions in out.span_positions.items():
+            meta.scatter_(1, positions, True)
+            for token_id in out.boundary_ids[kind]:
+                meta |= out.input_ids == token_id
+        mask = (out.think_mask & ~meta & out.valid)[:, 1:]
+        hidden = out.hidden[:, :-1][mask]
+        return lm_loss(self.backbone.lm_logits(hidden), out.input_ids[:, 1:][mask])
+
+    @torch.no_grad()
+    def sample(
+        self,
+        inputs: ModelInputs,
+        steps: int | None = None,
+        generator: torch.Generator | None = None,
+        think: bool = False,
+        max_think_tokens: int = 64,
+        x0: torch.Tensor | None = None,
+    ) -> ModelOutput:
+        """Answer a batch: optional greedy think block, then one backbone pass and
+        ``steps`` (default config, 8) Euler steps of the action expert."""
+        think_ids = None
+        if think:
+            think_ids = self.backbone.generate_think(self.backbone_inputs(inputs), max_think_tokens)
+        z, _ = self.encode(self.backbone_inputs(inputs, think_ids=think_ids))
+        chunk = self.action_expert.sample(z["act"], steps, x0=x0, generator=generator)
+        return ModelOutput(
+            box=self.box_head(z["box"]),
+            visibility=torch.sigmoid(self.vis_head(z["vis"])),
+            chunk=chunk,
+            think_ids=think_ids,
+        )
+
+
+def _with_think_ids(text: TextBatch, think_ids: Sequence[Sequence[int]], pad_id: int):
+    width = max(1, max(len(t) for t in think_ids))
+    ids = torch.full((len(think_ids), width), pad_id, dtype=torch.long)
+    mask = torch.zeros((len(think_ids), width), dtype=torch.bool)
+    for i, trace in enumerate(think_ids):
+        ids[i, : len(trace)] = torch.tensor(list(trace), dtype=torch.long)
+        mask[i, : len(trace)] = True
+    return TextBatch(text.prompt_ids, text.prompt_mask, ids, mask, text.state_ids, text.state_mask)

@@ -1,0 +1,97 @@
+"""CosFlyVLAPolicy: the CosFly-VLA model behind interface.Policy (policy id 'cosfly-vla')."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from cosfly_sim.limits import BOX_GRID
+
+from cosfly_policy.interface import Prediction, Window
+from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint
+from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
+from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
+from cosfly_policy.models.cosfly_vla.processing import process_window
+
+log = logging.getLogger(__name__)
+
+
+class CosFlyVLAPolicy:
+    """Answers one decision per ``predict`` with the CosFly-VLA model.
+
+    checkpoint:  a checkpoint directory (checkpoint.py); None builds ``config`` (default:
+                 CosFlyVLAConfig()) with a random initialisation from ``seed``.
+    config:      with a checkpoint, the config it must have (None: whatever it stores).
+    device:      torch device string.
+    seed:        seeds the random init and the flow noise; ``reset`` restarts the noise
+                 stream, so an episode replays identically.
+    think:       greedily generate a <think> block before the meta-query spans.
+    """
+
+    name = "cosfly-vla"
+
+    def __init__(
+        self,
+        checkpoint: str | Path | None = None,
+        config: CosFlyVLAConfig | None = None,
+        device: str = "cpu",
+        seed: int = 0,
+        think: bool = False,
+        max_think_tokens: int = 64,
+        flow_steps: int | None = None,
+    ) -> None:
+        self.device = torch.device(device)
+        self.seed = seed
+        self.think = think
+        self.max_think_tokens = max_think_tokens
+        if checkpoint is not None:
+            self.model = load_checkpoint(checkpoint, expected=config, device=self.device)
+            log.info("cosfly-vla: loaded %s", checkpoint)
+        else:
+            with torch.random.fork_rng(devices=[]):  # leave the caller's RNG alone
+                torch.manual_seed(seed)
+                self.model = CosFlyVLA(config or CosFlyVLAConfig()).to(self.device)
+            log.info("cosfly-vla: random init (seed %d), no checkpoint", seed)
+        self.model.eval()
+        self.flow_steps = flow_steps or self.model.config.action_expert.flow_steps
+        self.generator = torch.Generator(self.device)
+        self.reset()
+
+    @property
+    def config(self) -> CosFlyVLAConfig:
+        return self.model.config
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.model.parameters())
+
+    def reset(self) -> None:
+        self.generator.manual_seed(self.seed)
+
+    def predict(self, window: Window) -> Prediction:
+        """Raises ValueError on a malformed window (callers hold); a non-finite model answer
+        becomes a hold here."""
+        start = time.perf_counter()
+        inputs = process_window(window, self.config.processing, self.config.scales)
+        out = self.model.sample(
+            inputs,
+            steps=self.flow_steps,
+            generator=self.generator,
+            think=self.think,
+            max_think_tokens=self.max_think_tokens,
+        )
+        extra: dict = {"model_ms": (time.perf_counter() - start) * 1000.0}
+        if out.think_ids is not None:
+            extra["think"] = self.model.backbone.decode(out.think_ids[0])
+        pred = Prediction(
+            box=(out.box[0].cpu().numpy() * BOX_GRID).astype(np.float32),
+            visibility=float(out.visibility[0]),
+            chunk=self.model.normaliser.to_wire(out.chunk[0]),
+            extra=extra,
+        )
+        if not pred.is_finite():
+            log.warning("cosfly-vla: non-finite model output at step %d, holding", window.step)
+            return Prediction.hold("non-finite model output")
+        return pred

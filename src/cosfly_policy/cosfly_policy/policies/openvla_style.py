@@ -1,0 +1,315 @@
+"""OpenVLA-style baseline (policy id ``openvla-style``): discrete action tokens instead of
+the flow-matching expert, on the same backbone, spans, connectors, box and visibility
+heads as CosFly-VLA.
+
+Each of the 8 x 4 action values is one of 256 uniform bins over the normalised range
+[-1, 1] (action_tokenizer.py, scales 5 m, 5 m, 2 m, 30 deg). A small causal transformer
+decodes the 32 tokens autoregressively, row-major (dx_1 dy_1 dz_1 dyaw_1 dx_2 ...),
+conditioned on the connector output of the action span as a prefix:
+
+    [z_act_1 ... z_act_16] <bos> a_1 ... a_31   ->   predicts a_1 ... a_32
+
+It trains with cross-entropy under teacher forcing and decodes greedily. This keeps
+OpenVLA's defining choices (per-dimension 256-bin discretisation, autoregressive token
+prediction, CE loss) while reading the same backbone hidden states as CosFly-VLA. Unlike
+OpenVLA, the tokens are not decoded through the LLM's own vocabulary: the backbone
+interface answers one pass per decision, so the token decoder is a head on the action
+span (32 passes of a 2-layer head, not of the backbone).
+
+Checkpoints follow models/cosfly_vla/checkpoint.py: a directory with ``model.safetensors``
+and ``config.json`` (format ``cosfly-openvla-style``, version, config, normaliser,
+tokenizer hash, metadata); loading a checkpoint of another config names the differences.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from cosfly_sim.limits import BOX_GRID
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from cosfly_policy.interface import Prediction, Window
+from cosfly_policy.models.cosfly_vla.backbone import BackboneInputs, build_backbone
+from cosfly_policy.models.cosfly_vla.checkpoint import CheckpointError, _tokenizer_hash
+from cosfly_policy.models.cosfly_vla.configuration import (
+    META_QUERY_KINDS,
+    CosFlyVLAConfig,
+    config_differences,
+)
+from cosfly_policy.models.cosfly_vla.connector import Connector
+from cosfly_policy.models.cosfly_vla.heads import BoxHead, VisibilityHead
+from cosfly_policy.models.cosfly_vla.losses import (
+    LossOutput,
+    box_loss,
+    total_loss,
+    visibility_loss,
+)
+from cosfly_policy.models.cosfly_vla.modeling import ModelOutput
+from cosfly_policy.models.cosfly_vla.pick import gather_positions
+from cosfly_policy.models.cosfly_vla.processing import ModelInputs, Targets, process_window
+from cosfly_policy.policies.action_tokenizer import ActionTokenizer
+
+FORMAT = "cosfly-openvla-style"
+FORMAT_VERSION = 1
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+
+
+@dataclass
+class TokenDecoderConfig:
+    hidden_size: int = 128
+    num_layers: int = 2
+    num_heads: int = 4
+    num_bins: int = 256
+
+
+@dataclass
+class OpenVLAStyleConfig:
+    """``vla``: backbone, processing, spans, connectors, heads, scales and loss weights
+    shared with CosFly-VLA (its action_expert section is unused); ``decoder``: the token
+    head."""
+
+    vla: CosFlyVLAConfig = field(default_factory=CosFlyVLAConfig)
+    decoder: TokenDecoderConfig = field(default_factory=TokenDecoderConfig)
+
+    @staticmethod
+    def tiny() -> OpenVLAStyleConfig:
+        return OpenVLAStyleConfig(
+            vla=CosFlyVLAConfig.tiny(),
+            decoder=TokenDecoderConfig(hidden_size=64, num_layers=2, num_heads=4),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"vla": self.vla.to_dict(), "decoder": asdict(self.decoder)}
+
+    @staticmethod
+    def from_dict(data: dict[str, Any]) -> OpenVLAStyleConfig:
+        unknown = sorted(set(data) - {"vla", "decoder"})
+        if unknown:
+            raise ValueError(f"unknown config field(s): {', '.join(unknown)}")
+        try:
+            decoder = TokenDecoderConfig(**data.get("decoder", {}))
+        except TypeError as exc:
+            raise ValueError(f"config field decoder: {exc}") from exc
+        return OpenVLAStyleConfig(CosFlyVLAConfig.from_dict(data.get("vla", {})), decoder)
+
+
+class ActionTokenDecoder(nn.Module):
+    """Causal transformer over [prefix z_act ; <bos> ; action tokens] -> next-bin logits."""
+
+    def __init__(self, in_size: int, prefix_len: int, num_tokens: int, cfg: TokenDecoderConfig):
+        super().__init__()
+        d = cfg.hidden_size
+        self.num_tokens, self.num_bins = num_tokens, cfg.num_bins
+        self.memory_proj = nn.Linear(in_size, d)
+        self.tok_emb = nn.Embedding(cfg.num_bins + 1, d)  # the last id is <bos>
+        self.pos = nn.Parameter(torch.randn(prefix_len + num_tokens, d) * 0.02)
+        layer = nn.TransformerEncoderLayer(
+            d, cfg.num_heads, 4 * d, dropout=0.0, activation="gelu", batch_first=True,
+            norm_first=True,
+        )  # fmt: skip
+        self.blocks = nn.TransformerEncoder(layer, cfg.num_layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(d)
+        self.out = nn.Linear(d, cfg.num_bins)
+
+    def logits(self, z_act: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+        """z_act (B, M, D), tokens (B, T) with T < num_tokens given so far ->
+        (B, T + 1, num_bins) logits of tokens 1..T+1."""
+        b, m = z_act.shape[:2]
+        bos = torch.full((b, 1), self.num_bins, dtype=torch.long, device=z_act.device)
+        seq = torch.cat([self.memory_proj(z_act), self.tok_emb(torch.cat([bos, tokens], 1))], 1)
+        seq = seq + self.pos[: seq.shape[1]]
+        n = seq.shape[1]
+        causal = torch.triu(torch.full((n, n), float("-inf"), device=seq.device), diagonal=1)
+        h = self.blocks(seq, mask=causal)
+        return self.out(self.norm(h[:, m:]))
+
+    def teacher_forced_logits(self, z_act: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+        """tokens (B, N) ground truth -> (B, N, num_bins) logits, each from its prefix."""
+        return self.logits(z_act, tokens[:, :-1])
+
+    @torch.no_grad()
+    def greedy(self, z_act: torch.Tensor) -> torch.Tensor:
+        """(B, M, D) -> (B, num_tokens) long, one argmax token at a time."""
+        tokens = torch.zeros((z_act.shape[0], 0), dtype=torch.long, device=z_act.device)
+        for _ in range(self.num_tokens):
+            nxt = self.logits(z_act, tokens)[:, -1].argmax(-1, keepdim=True)
+            tokens = torch.cat([tokens, nxt], 1)
+        return tokens
+
+
+class OpenVLAStyle(nn.Module):
+    def __init__(self, config: OpenVLAStyleConfig) -> None:
+        super().__init__()
+        self.config = config
+        vla = config.vla
+        self.backbone = build_backbone(vla)
+        d, dc = self.backbone.hidden_size, vla.connector.out_size
+        self.connectors = nn.ModuleDict({k: Connector(d, vla.connector) for k in META_QUERY_KINDS})
+        self.horizon, self.action_dim = vla.action_expert.horizon, vla.action_expert.action_dim
+        self.decoder = ActionTokenDecoder(
+            dc, vla.queries.num_act, self.horizon * self.action_dim, config.decoder
+        )
+        self.box_head = BoxHead(dc, vla.heads.hidden_size)
+        self.vis_head = VisibilityHead(dc, vla.heads.hidden_size)
+        self.tokenizer = ActionTokenizer(config.decoder.num_bins, vla.scales.as_tuple())
+        self.normaliser = self.tokenizer.normaliser
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def _encode(self, inputs: ModelInputs) -> dict[str, torch.Tensor]:
+        text = self.backbone.tokenize(inputs.prompt, None, inputs.state_text).to(self.device)
+        inputs = inputs.to(self.device)
+        out = self.backbone(
+            BackboneInputs(
+                inputs.frames, inputs.crop, inputs.crop_box, inputs.state, inputs.state_text, text
+            )  # fmt: skip
+        )
+        return {
+            kind: self.connectors[kind](gather_positions(out.hidden, out.span_positions[kind]))
+            for kind in META_QUERY_KINDS
+        }
+
+    def forward(self, inputs: ModelInputs, targets: Targets) -> LossOutput:
+        """SFT losses: per-sample mean token CE (as L_act), L1 + GIoU, BCE."""
+        z = self._encode(inputs)
+        dev = self.device
+        tokens = self.tokenizer.to_bins(targets.chunk.to(dev)).flatten(1)  # (B, 32)
+        logits = self.decoder.teacher_forced_logits(z["act"], tokens)
+        act = F.cross_entropy(logits.transpose(1, 2), tokens, reduction="none").mean(1)
+        box = box_loss(self.box_head(z["box"]), targets.box.to(dev), self.config.vla.loss.giou)
+        vis = visibility_loss(self.vis_head(z["vis"]), targets.visible.to(dev))
+        no_lm = torch.zeros((), device=dev)  # this baseline has no think block
+        return total_loss(
+            act, box, targets.box_valid.to(dev), vis, targets.weight.to(dev), no_lm,
+            self.config.vla.loss,
+        )  # fmt: skip
+
+    @torch.no_grad()
+    def sample(self, inputs: ModelInputs) -> ModelOutput:
+        """Greedy decode: box b/1000, visibility probability, normalised chunk at bin centres."""
+        z = self._encode(inputs)
+        tokens = self.decoder.greedy(z["act"])
+        chunk = self.tokenizer.from_bins(tokens).view(-1, self.horizon, self.action_dim)
+        return ModelOutput(
+            box=self.box_head(z["box"]),
+            visibility=torch.sigmoid(self.vis_head(z["vis"])),
+            chunk=chunk,
+        )
+
+
+class OpenVLAStylePolicy:
+    """interface.Policy over an OpenVLAStyle model."""
+
+    name = "openvla-style"
+
+    def __init__(self, model: OpenVLAStyle, device: str | torch.device = "cpu") -> None:
+        self.model = model.to(device).eval()
+
+    def reset(self) -> None:
+        """Stateless between decisions."""
+
+    def predict(self, window: Window) -> Prediction:
+        cfg = self.model.config.vla
+        inputs = process_window(window, cfg.processing, cfg.scales)
+        out = self.model.sample(inputs)
+        chunk = self.model.normaliser.to_wire(out.chunk[0].cpu())
+        box = (out.box[0].cpu().double().numpy() * BOX_GRID).astype(np.float32)
+        return Prediction(box=box, visibility=float(out.visibility[0]), chunk=chunk)
+
+
+# -- checkpoints ------------------------------------------------------------------------
+
+
+def _reloadable_keys(model: nn.Module) -> set[str]:
+    """State keys the backbone rebuilds from its own source (frozen pretrained Qwen
+    weights come from backbone.qwen.model_path), so a checkpoint need not carry them."""
+    fn = getattr(model.backbone, "reloadable_state_keys", None)
+    return {f"backbone.{k}" for k in fn()} if fn is not None else set()
+
+
+def save_openvla_checkpoint(
+    model: OpenVLAStyle, path: str | Path, metadata: dict[str, Any] | None = None
+) -> Path:
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    skip = _reloadable_keys(model)
+    state = {
+        k: v.detach().cpu().contiguous() for k, v in model.state_dict().items() if k not in skip
+    }
+    save_file(state, str(path / WEIGHTS_FILE), metadata={"format": FORMAT})
+    doc = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "config": model.config.to_dict(),
+        "normaliser": model.normaliser.to_dict(),
+        "tokenizer": _tokenizer_hash(model.config.vla),
+        "metadata": metadata or {},
+    }
+    tmp = path / (CONFIG_FILE + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2, sort_keys=True))
+    tmp.replace(path / CONFIG_FILE)
+    return path
+
+
+def load_openvla_checkpoint(
+    path: str | Path,
+    expected: OpenVLAStyleConfig | None = None,
+    device: str | torch.device = "cpu",
+) -> OpenVLAStyle:
+    """Build the stored config's model and load its weights; raise CheckpointError naming
+    what is wrong (missing/corrupt files, format, differing config fields, weights)."""
+    path = Path(path)
+    for name in (WEIGHTS_FILE, CONFIG_FILE):
+        if not (path / name).is_file():
+            raise CheckpointError(f"checkpoint {path}: missing {name}")
+    try:
+        doc = json.loads((path / CONFIG_FILE).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{path / CONFIG_FILE}: truncated or corrupt JSON ({exc})") from exc
+    if doc.get("format") != FORMAT or doc.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path}: not a {FORMAT} v{FORMAT_VERSION} checkpoint "
+            f"(format {doc.get('format')!r} v{doc.get('format_version')!r})"
+        )
+    try:
+        config = OpenVLAStyleConfig.from_dict(doc["config"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: bad config ({exc})") from exc
+    if expected is not None:
+        diffs = config_differences(config.to_dict(), expected.to_dict())
+        if diffs:
+            raise CheckpointError(
+                f"{path}: checkpoint config differs from the expected one in {len(diffs)} "
+                "field(s) (checkpoint vs expected): " + "; ".join(diffs)
+            )
+    if doc.get("tokenizer") != _tokenizer_hash(config.vla):
+        raise CheckpointError(f"{path}: tokenizer vocabulary {doc.get('tokenizer')!r} differs")
+    try:
+        state = load_file(str(path / WEIGHTS_FILE))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path / WEIGHTS_FILE}: truncated or corrupt ({exc})") from exc
+    model = OpenVLAStyle(config)
+    own = {k: v for k, v in model.state_dict().items() if k not in _reloadable_keys(model)}
+    missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
+    if missing or unexpected:
+        raise CheckpointError(
+            f"{path}: weights do not match the config: missing {missing[:5]}, "
+            f"unexpected {unexpected[:5]}"
+        )
+    bad = [f"{k}: {tuple(state[k].shape)} vs {tuple(v.shape)}" for k, v in own.items()
+           if state[k].shape != v.shape]  # fmt: skip
+    if bad:
+        raise CheckpointError(f"{path}: weight shapes differ: " + "; ".join(bad[:5]))
+    model.load_state_dict(state, strict=False)
+    return model.to(device)

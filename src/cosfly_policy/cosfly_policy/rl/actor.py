@@ -1,0 +1,117 @@
+"""The policy as RL sees it: a frozen observer and a trainable, differentiable action mean.
+
+An ``RLActor`` splits a decision in two:
+
+- ``observe(obs)`` (no gradients): everything frozen. For CosFly-VLA that is the backbone,
+  the meta-query connectors and the box / visibility heads; it returns the action
+  connector span z_act (the condition of the action expert) and the predicted box.
+- ``mean(cond)`` (with gradients): mu_theta(s), the deterministic flow mean: the action
+  expert integrated by Euler from x0 = 0, the mean of its N(0, I) source, so the chunk is a
+  deterministic function of the state. Only ``trainable()`` gets gradients.
+
+Rollouts store ``cond``, so the update never reruns the frozen backbone.
+``load_trainable(state, version)`` is the hot reload: the serving policy takes the new
+action-expert weights and the version counter every rollout is stamped with.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from cosfly_sim.limits import BOX_GRID
+from torch import nn
+
+from cosfly_policy.interface import Window
+from cosfly_policy.models.cosfly_vla.action_expert import euler_sample
+from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
+
+
+@dataclass
+class Observed:
+    """cond: (...) float32 condition of one state (no batch dim); box: (4,) 0-1000 grid
+    predicted box of the current frame, or None for actors without a box head."""
+
+    cond: torch.Tensor
+    box: np.ndarray | None = None
+
+
+class RLActor(Protocol):
+    version: int
+
+    def observe(self, obs: Any) -> Observed: ...
+
+    def mean(self, cond: torch.Tensor) -> torch.Tensor:
+        """(B, ...) conditions -> (B, H_a, A) normalised mean chunks (differentiable)."""
+
+    def to_wire(self, chunk: torch.Tensor) -> np.ndarray:
+        """(H_a, A) normalised -> (H_a, A) wire units."""
+
+    def to_model(self, chunk: np.ndarray) -> torch.Tensor:
+        """(H_a, A) wire units -> (H_a, A) normalised."""
+
+    def trainable(self) -> nn.Module: ...
+
+    def load_trainable(self, state: dict[str, torch.Tensor], version: int) -> None: ...
+
+
+def trainable_state(actor: RLActor) -> dict[str, torch.Tensor]:
+    """A detached CPU copy of the trainable weights (what gets shipped to workers)."""
+    return {k: v.detach().cpu().clone() for k, v in actor.trainable().state_dict().items()}
+
+
+def hot_reload(policy: CosFlyVLAPolicy, state: dict[str, torch.Tensor], version: int) -> None:
+    """Load new action-expert weights into a serving CosFlyVLAPolicy in place and stamp it
+    with ``version`` (``policy.rl_version``); the rest of the model is untouched."""
+    policy.model.action_expert.load_state_dict(state)
+    policy.rl_version = int(version)
+
+
+class VLAActor:
+    """CosFly-VLA behind ``RLActor``; wraps (and hot-reloads) a serving CosFlyVLAPolicy.
+
+    Freezes every parameter except the action expert's."""
+
+    def __init__(self, policy: CosFlyVLAPolicy, flow_steps: int | None = None) -> None:
+        self.policy = policy
+        self.model = policy.model
+        self.flow_steps = flow_steps or policy.flow_steps
+        for name, p in self.model.named_parameters():
+            p.requires_grad_(name.startswith("action_expert."))
+        self.version = getattr(policy, "rl_version", 0)
+
+    @torch.no_grad()
+    def observe(self, window: Window) -> Observed:
+        from cosfly_policy.models.cosfly_vla.processing import process_window
+
+        cfg = self.model.config
+        inputs = process_window(window, cfg.processing, cfg.scales)
+        z, _ = self.model.encode(self.model.backbone_inputs(inputs))
+        box = self.model.box_head(z["box"])[0].cpu().numpy() * BOX_GRID
+        return Observed(cond=z["act"][0].detach().float().cpu(), box=box.astype(np.float32))
+
+    def mean(self, cond: torch.Tensor) -> torch.Tensor:
+        expert = self.model.action_expert
+        cond = cond.to(self.model.device)
+        condition = expert.condition(cond)
+        x0 = torch.zeros(
+            (cond.shape[0], expert.cfg.horizon, expert.cfg.action_dim),
+            dtype=cond.dtype,
+            device=cond.device,
+        )
+        return euler_sample(lambda x, t: expert.velocity(x, t, condition), x0, self.flow_steps)
+
+    def to_wire(self, chunk: torch.Tensor) -> np.ndarray:
+        return self.model.normaliser.to_wire(chunk)
+
+    def to_model(self, chunk: np.ndarray) -> torch.Tensor:
+        return self.model.normaliser.to_model(chunk)
+
+    def trainable(self) -> nn.Module:
+        return self.model.action_expert
+
+    def load_trainable(self, state: dict[str, torch.Tensor], version: int) -> None:
+        hot_reload(self.policy, state, version)
+        self.version = int(version)

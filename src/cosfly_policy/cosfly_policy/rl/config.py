@@ -1,0 +1,75 @@
+"""``cosfly-train rl`` configuration: one flat dataclass (so ``--set key=value`` works)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from cosfly_policy.rl.egfpo import EGFPOConfig, RewardConfig
+
+
+@dataclass
+class RLConfig:
+    out_dir: str = "runs/rl"
+    resume: bool = True  # continue from out_dir's latest checkpoint if there is one
+    env: str = "sim"  # "sim" (CosFly-VLA in TrackingEnv) or "toy" (toy.py, no simulator)
+    # --- policy
+    init_checkpoint: str = ""  # SFT checkpoint dir; "" the shipped default; "random"
+    model: str = "default"  # config of a "random" model: "default" or "tiny"
+    flow_steps: int = 0  # Euler steps of the flow mean; 0 = the model's
+    # --- episodes
+    suite: str = "rl"  # shipped suite name or a suite JSON path
+    split: str = "rl-train"  # EpisodeSpec.suite to draw start conditions from; "" = all
+    planned_frames: int = 0  # shorten episodes (0 = as in the suite)
+    render: bool = True
+    # --- EG-FPO
+    iterations: int = 20
+    groups_per_iteration: int = 4  # start conditions per iteration
+    k: int = 4  # online trajectories per group (plus one expert anchor)
+    sigma: float = 0.1  # std of the Gaussian proxy, normalised action units
+    lr: float = 1e-5
+    epochs: int = 2
+    minibatch: int = 64  # steps per gradient step
+    max_grad_norm: float = 1.0
+    clip: float = 0.2
+    dual_clip: float = 3.0
+    kl_limit: float = 0.02
+    adv_eps: float = 1e-6
+    # --- reward (eq. rl_reward)
+    standoff_m: float = 28.0
+    w_distance: float = 1.0
+    w_iou: float = 0.5
+    collision_penalty: float = -5.0
+    success_bonus: float = 5.0
+    # --- seeds and scale-out
+    seed: int = 0
+    ray: str = "off"  # "off", "local", or a cluster address ("auto", "ray://host:10001")
+    workers: int = 2
+    ray_num_cpus: int = 2  # local instance only
+    worker_cpus: float = 1.0
+    checkpoint_every: int = 1
+
+    def egfpo(self) -> EGFPOConfig:
+        return EGFPOConfig(self.clip, self.dual_clip, self.kl_limit, self.adv_eps)
+
+    def reward(self) -> RewardConfig:
+        return RewardConfig(
+            self.standoff_m, self.w_distance, self.w_iou, self.collision_penalty,
+            self.success_bonus,
+        )  # fmt: skip
+
+    def validate(self) -> None:
+        if self.env not in ("sim", "toy"):
+            raise ValueError(f"env: expected 'sim' or 'toy', got {self.env!r}")
+        if self.k < 1 or self.groups_per_iteration < 1 or self.iterations < 0:
+            raise ValueError("k and groups_per_iteration must be >= 1, iterations >= 0")
+        if not self.sigma > 0:
+            raise ValueError(f"sigma must be > 0, got {self.sigma}")
+        if not 0 < self.clip < 1:
+            raise ValueError(f"clip must be in (0, 1), got {self.clip}")
+        if 0 < self.dual_clip <= 1:
+            raise ValueError(f"dual_clip must be > 1 (or 0 for off), got {self.dual_clip}")
+
+
+# Fields that may change between a run and its resumption without changing its meaning.
+RESUMABLE_CHANGES = {"out_dir", "resume", "iterations", "ray", "workers", "ray_num_cpus",
+                     "worker_cpus", "checkpoint_every"}  # fmt: skip

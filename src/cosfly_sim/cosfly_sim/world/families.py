@@ -1,0 +1,149 @@
+"""Map families: the statistics that make one kind of city differ from another.
+
+``downtown`` is the seen family (dense tall blocks, the paper's Town10HD role); the three
+unseen families differ in layout and occluder statistics (the Town01/03/05 role).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class FamilyParams:
+    name: str
+    blocks: tuple[int, int]  # blocks along x, y
+    block_size: tuple[float, float]  # m, min/max edge of a block (sidewalk included)
+    road_width: float  # m, kerb to kerb
+    sidewalk_width: float  # m
+    lots: tuple[int, int]  # min/max building lots along one block edge
+    building_height: tuple[float, float]  # m
+    building_fill: float  # probability that a lot holds a building (else a yard/plaza)
+    setback: tuple[float, float]  # m between sidewalk and facade
+    street_tree_spacing: float  # m between street trees (0: none)
+    tree_prob: float  # probability of a tree at each slot
+    yard_trees: int  # extra trees per empty lot
+    pole_spacing: float  # m between lamp poles
+    banner_prob: float  # probability that a road segment carries a banner across it
+    shelters_per_block: float  # expected bus shelters per block
+    parked_per_edge: float  # expected parked vehicles per block edge
+    alley_prob: float  # probability that a block is split by a narrow alley
+    palette: tuple[tuple[float, float, float], ...]  # facade colours
+    street_tree_radius: tuple[float, float] = (1.3, 2.0)  # m, canopy radius of street trees
+
+
+DOWNTOWN_PALETTE = (
+    (0.62, 0.60, 0.58),
+    (0.55, 0.48, 0.42),
+    (0.70, 0.66, 0.58),
+    (0.45, 0.50, 0.56),
+    (0.66, 0.52, 0.44),
+    (0.52, 0.55, 0.52),
+    (0.78, 0.74, 0.66),
+)
+HOUSE_PALETTE = (
+    (0.85, 0.80, 0.68),
+    (0.75, 0.55, 0.45),
+    (0.90, 0.88, 0.82),
+    (0.62, 0.68, 0.72),
+    (0.80, 0.70, 0.50),
+    (0.70, 0.45, 0.38),
+)
+
+FAMILIES: dict[str, FamilyParams] = {
+    "downtown": FamilyParams(
+        name="downtown",
+        blocks=(4, 4),
+        block_size=(46.0, 58.0),
+        road_width=12.0,
+        sidewalk_width=5.0,
+        lots=(2, 3),
+        building_height=(14.0, 55.0),
+        building_fill=0.9,
+        setback=(0.0, 1.5),
+        street_tree_spacing=11.0,
+        tree_prob=0.55,
+        yard_trees=2,
+        pole_spacing=18.0,
+        banner_prob=0.35,
+        shelters_per_block=1.0,
+        parked_per_edge=2.2,
+        alley_prob=0.0,
+        palette=DOWNTOWN_PALETTE,
+    ),
+    "smalltown": FamilyParams(
+        name="smalltown",
+        blocks=(4, 4),
+        block_size=(38.0, 48.0),
+        road_width=9.0,
+        sidewalk_width=3.5,
+        lots=(2, 4),
+        building_height=(5.0, 11.0),
+        building_fill=0.7,
+        setback=(1.5, 4.0),
+        street_tree_spacing=8.0,
+        tree_prob=0.75,
+        yard_trees=3,
+        pole_spacing=22.0,
+        banner_prob=0.1,
+        shelters_per_block=0.4,
+        parked_per_edge=1.2,
+        alley_prob=0.0,
+        palette=HOUSE_PALETTE,
+    ),
+    "suburb": FamilyParams(
+        name="suburb",
+        blocks=(3, 3),
+        block_size=(64.0, 76.0),
+        road_width=16.0,
+        sidewalk_width=4.0,
+        lots=(2, 3),
+        building_height=(4.0, 9.0),
+        building_fill=0.6,
+        setback=(5.0, 9.0),
+        street_tree_spacing=7.5,
+        tree_prob=0.9,
+        yard_trees=2,
+        pole_spacing=25.0,
+        banner_prob=0.05,
+        shelters_per_block=1.5,
+        parked_per_edge=0.8,
+        alley_prob=0.0,
+        palette=HOUSE_PALETTE,
+        street_tree_radius=(2.4, 3.4),  # broad avenue trees over the sidewalks
+    ),
+    "alleys": FamilyParams(
+        name="alleys",
+        blocks=(5, 5),
+        block_size=(32.0, 40.0),
+        road_width=8.0,
+        sidewalk_width=3.0,
+        lots=(2, 3),
+        building_height=(10.0, 34.0),
+        building_fill=0.95,
+        setback=(0.0, 0.5),
+        street_tree_spacing=12.0,
+        tree_prob=0.3,
+        yard_trees=1,
+        pole_spacing=14.0,
+        banner_prob=0.5,
+        shelters_per_block=0.3,
+        parked_per_edge=1.0,
+        alley_prob=0.6,
+        palette=DOWNTOWN_PALETTE,
+    ),
+}
+
+SEEN_FAMILY = "downtown"
+UNSEEN_FAMILIES = ("smalltown", "suburb", "alleys")
+
+
+def family_names() -> list[str]:
+    """All family names, the seen family first."""
+    return [SEEN_FAMILY, *UNSEEN_FAMILIES]
+
+
+def get_family(name: str) -> FamilyParams:
+    if name not in FAMILIES:
+        raise ValueError(f"unknown map family {name!r}; known: {', '.join(family_names())}")
+    return FAMILIES[name]

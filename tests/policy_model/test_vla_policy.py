@@ -1,0 +1,60 @@
+"""CosFlyVLAPolicy behind interface.Policy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from cosfly_policy.interface import Policy
+from cosfly_policy.models.cosfly_vla import CosFlyVLAConfig
+from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
+from vla_helpers import synthetic_window
+
+
+def test_default_policy_answers_a_window_with_finite_shapes():
+    policy = CosFlyVLAPolicy(seed=0)
+    assert isinstance(policy, Policy) and policy.name == "cosfly-vla"
+    pred = policy.predict(synthetic_window(0)[0])
+    assert pred.chunk.shape == (8, 4) and pred.box.shape == (4,)
+    assert pred.is_finite() and 0.0 <= pred.visibility <= 1.0
+    assert np.all((pred.box >= 0) & (pred.box <= 1000)) and pred.box[0] <= pred.box[2]
+    assert "think" not in pred.extra
+
+
+def test_same_seed_same_answers_and_reset_replays():
+    window = synthetic_window(1)[0]
+    a, b = (
+        CosFlyVLAPolicy(config=CosFlyVLAConfig.tiny(), seed=4),
+        CosFlyVLAPolicy(config=CosFlyVLAConfig.tiny(), seed=4),
+    )
+    first = [a.predict(window).chunk for _ in range(2)]
+    assert not np.array_equal(first[0], first[1])  # fresh flow noise per decision
+    assert np.array_equal(first[0], b.predict(window).chunk)
+    a.reset()
+    assert np.array_equal(a.predict(window).chunk, first[0])
+    other = CosFlyVLAPolicy(config=CosFlyVLAConfig.tiny(), seed=5)
+    assert not np.array_equal(other.predict(window).box, a.predict(window).box)
+
+
+def test_think_block_path_generates_and_answers():
+    policy = CosFlyVLAPolicy(config=CosFlyVLAConfig.tiny(), seed=2, think=True, max_think_tokens=5)
+    pred = policy.predict(synthetic_window(2)[0])
+    assert isinstance(pred.extra["think"], str) and pred.extra["think"]
+    assert pred.chunk.shape == (8, 4) and pred.is_finite()
+    plain = CosFlyVLAPolicy(config=CosFlyVLAConfig.tiny(), seed=2).predict(synthetic_window(2)[0])
+    assert not np.allclose(plain.box, pred.box)  # the spans read the generated trace
+
+
+def test_non_finite_model_output_becomes_a_hold():
+    policy = CosFlyVLAPolicy(config=CosFlyVLAConfig.tiny(), seed=0)
+    with torch.no_grad():
+        policy.model.box_head.mlp[-1].bias.fill_(float("nan"))
+    pred = policy.predict(synthetic_window(3)[0])
+    assert pred.extra.get("hold") and pred.visibility == 0.0 and not pred.chunk.any()
+
+
+def test_bad_window_raises_for_the_caller_to_hold():
+    window = synthetic_window(4)[0]
+    window.poses[0, 3] = np.inf
+    with pytest.raises(ValueError, match="poses"):
+        CosFlyVLAPolicy(config=CosFlyVLAConfig.tiny()).predict(window)

@@ -1,0 +1,83 @@
+"""EG-FPO on the real closed loop: a tiny CosFly-VLA in TrackingEnv (rendered), one group.
+
+One 15-frame episode (2 decision steps), K=1 online rollout + the expert anchor; checks the
+trajectories, the reward terms against the frames, that only the action expert trains,
+the hot reload into the serving policy and the exported checkpoint.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint
+from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
+from cosfly_policy.rl.actor import trainable_state
+from cosfly_policy.rl.config import RLConfig
+from cosfly_policy.rl.egfpo import step_reward
+from cosfly_policy.rl.trainer import EGFPOTrainer
+from cosfly_policy.rl.workers import InProcessPool, VLAFactory
+from cosfly_sim.env import TrackingEnv
+from cosfly_sim.generation import sample_spec
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def spec():
+    env = TrackingEnv(render=False)
+    try:
+        return sample_spec(env, "test", "downtown", 0, 5, planned_frames=15)
+    finally:
+        env.close()
+
+
+def test_one_group_in_the_simulator_trains_only_the_action_expert(spec, tmp_path):
+    factory = VLAFactory(checkpoint="random", config=CosFlyVLAConfig.tiny().to_dict(), seed=0)
+    cfg = RLConfig(out_dir=str(tmp_path), resume=False, iterations=1, groups_per_iteration=1,
+                   k=1, lr=1e-3, sigma=0.1)  # fmt: skip
+    pool = InProcessPool(factory)
+    t = EGFPOTrainer(cfg, factory, [spec], pool, progress=False)
+    pool.broadcast(trainable_state(t.actor), t.version)
+    result = pool.collect(t.tasks(0))
+    assert not result.dropped, result.errors
+    online, expert = result.trajectories
+    assert (online.member, online.expert, expert.member, expert.expert) == (0, False, 1, True)
+    for traj in (online, expert):
+        assert traj.length == 2 and traj.version == 0  # 15 frames: 2 decision steps
+        assert traj.cond.shape == (2, 16, 64) and traj.actions.shape == (2, 8, 4)
+        assert np.all(np.isfinite(traj.rewards))
+        # each reward is eq. (rl_reward) of the logged distance and IoU, plus the success
+        # bonus on the last step of a successful episode (nothing collides here)
+        assert not traj.collision
+        dist, iou = traj.info["distance"], traj.info["iou"]
+        last = traj.length - 1
+        expected = [
+            float(step_reward(dist[k], iou[k], False, traj.success and k == last, cfg.reward()))
+            for k in range(traj.length)
+        ]
+        assert traj.rewards.tolist() == pytest.approx(expected, abs=1e-5)
+    assert np.all(np.isfinite(online.logp_old)) and np.all(np.isnan(expert.logp_old))
+    # the episode's last frames are the expert's (the anchor ran last): distances match
+    frames = pool.worker.env.frames
+    assert expert.info["distance"][-1] == pytest.approx(frames[-1].truth.distance)
+
+    before = {k: v.clone() for k, v in t.actor.model.state_dict().items()}
+    stats = t.update(result.trajectories)
+    assert not stats.skipped and stats.gradient_steps >= 1
+    after = t.actor.model.state_dict()
+    changed = [k for k in before if not torch.equal(before[k], after[k])]
+    assert changed and all(k.startswith("action_expert.") for k in changed)
+
+    # hot reload: the worker's serving policy takes the new head and the version
+    pool.broadcast(trainable_state(t.actor), 1)
+    served = pool.worker.actor.policy
+    assert served.rl_version == 1
+    for k, v in served.model.action_expert.state_dict().items():
+        assert torch.equal(v, t.actor.model.action_expert.state_dict()[k])
+
+    t.version, t.iteration = 1, 1
+    t.save()
+    model = load_checkpoint(tmp_path / "model")
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, after[k])

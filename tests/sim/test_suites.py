@@ -1,0 +1,121 @@
+"""The shipped suites and suite validation."""
+
+from __future__ import annotations
+
+import copy
+import json
+from collections import Counter
+
+import numpy as np
+import pytest
+from cosfly_sim.episode import EpisodeSpec, grade
+from cosfly_sim.suite_cli import main as suite_main
+from cosfly_sim.suites import load_suite, shipped_path, suite_problems, validate_suite
+from cosfly_sim.world.families import SEEN_FAMILY, UNSEEN_FAMILIES
+
+
+@pytest.fixture(scope="module")
+def seen():
+    return load_suite("seen-test")
+
+
+@pytest.fixture(scope="module")
+def unseen():
+    return load_suite("unseen-test")
+
+
+def check_grades(episodes):
+    for ep in episodes:
+        assert ep.occ_rate <= 0.70, ep.episode_id
+        assert ep.difficulty == grade(ep.occ_rate), ep.episode_id
+        if ep.difficulty == "Easy":
+            assert ep.occ_rate < 0.05
+        elif ep.difficulty == "Medium":
+            assert 0.05 <= ep.occ_rate < 0.20
+        else:
+            assert ep.occ_rate >= 0.20
+        assert 0 <= ep.occ_streak_s <= ep.planned_frames * 0.5
+        assert ep.expert_path is not None and ep.expert_path.shape == (ep.planned_frames, 4)
+        assert 1.0 <= ep.target_speed <= 1.6 and ep.prompt.startswith(
+            "Follow the pedestrian in the "
+        )
+
+
+def test_seen_test_counts_and_grades(seen):
+    assert len(seen.episodes) == 100
+    assert Counter(ep.difficulty for ep in seen.episodes) == {"Easy": 34, "Medium": 33, "Hard": 33}
+    assert {ep.map_family for ep in seen.episodes} == {SEEN_FAMILY}
+    assert {ep.suite for ep in seen.episodes} == {"seen-test"}
+    assert len(set(seen.ids())) == 100
+    check_grades(seen.episodes)
+
+
+def test_unseen_test_counts_and_grades(unseen):
+    assert len(unseen.episodes) == 90
+    counts = Counter((ep.map_family, ep.difficulty) for ep in unseen.episodes)
+    assert counts == {(f, g): 10 for f in UNSEEN_FAMILIES for g in ("Easy", "Medium", "Hard")}
+    assert SEEN_FAMILY not in {ep.map_family for ep in unseen.episodes}
+    check_grades(unseen.episodes)
+
+
+def test_train_and_rl_suites_are_valid_and_use_seen_maps():
+    for name in ("train", "rl"):
+        assert validate_suite(name) == []
+        suite = load_suite(name)
+        assert suite.episodes and {ep.map_family for ep in suite.episodes} == {SEEN_FAMILY}
+        check_grades(suite.episodes)
+    rl = load_suite("rl")
+    assert rl.split("rl-train") and rl.split("rl-test")
+    assert len({ep.map_seed for ep in rl.episodes}) == 11
+
+
+def test_shipped_suites_validate(seen):
+    for name in ("seen-test", "unseen-test"):
+        assert validate_suite(name) == []
+    ep = seen.episodes[3]
+    assert seen.get(ep.episode_id) is ep
+    with pytest.raises(KeyError):
+        seen.get("no-such-episode")
+    again = EpisodeSpec.from_dict(json.loads(json.dumps(ep.to_dict())))
+    assert again == ep and np.allclose(again.expert_path, ep.expert_path)
+
+
+def test_validation_names_episode_and_field(tmp_path):
+    data = json.loads(shipped_path("seen-test").read_text())
+    bad = copy.deepcopy(data)
+    bad["episodes"][2]["target_speed"] = float("nan")
+    bad["episodes"][5]["route"] = [[0.0, 0.0]]
+    bad["episodes"][7]["difficulty"] = "Easy" if bad["episodes"][7]["occ_rate"] >= 0.05 else "Hard"
+    del bad["episodes"][9]["start_pose"]
+    bad["episodes"][11]["episode_id"] = bad["episodes"][12]["episode_id"]
+    problems = suite_problems(bad)
+    ids = [bad["episodes"][i]["episode_id"] for i in (2, 5, 7, 9, 12)]
+    for eid, field in zip(
+        ids, ("target_speed", "route", "difficulty", "start_pose", "episode_id"), strict=True
+    ):
+        assert any(p.startswith(f"{eid}: {field}:") for p in problems), (eid, field, problems)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(bad))
+    assert validate_suite(path) == problems or len(validate_suite(path)) == len(problems)
+    with pytest.raises(ValueError, match="target_speed"):
+        load_suite(path)
+    assert suite_main(["validate", str(path)]) == 1
+    assert suite_main(["validate", "seen-test"]) == 0
+
+
+def test_cli_families(capsys):
+    assert suite_main(["families"]) == 0
+    assert capsys.readouterr().out.strip() == "downtown,smalltown,suburb,alleys"
+
+
+def test_cli_generate_grades_and_writes_a_valid_suite(tmp_path):
+    out = tmp_path / "tiny.json"
+    args = ["generate", "--family", "suburb", "--seeds", "0:1", "--out", str(out), "--workers", "1"]
+    assert suite_main(args) == 0
+    assert validate_suite(out) == []
+    suite = load_suite(out)
+    assert len(suite.episodes) == 1
+    ep = suite.episodes[0]
+    assert ep.map_family == "suburb" and ep.difficulty == grade(ep.occ_rate)
+    assert suite_main(["show", str(out), "--episodes"]) == 0
+    assert suite_main(["generate", "--family", "nowhere", "--seeds", "0:1", "--out", str(out)]) == 2
