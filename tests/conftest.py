@@ -7,6 +7,7 @@ in-test rclpy node to talk to them.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -49,10 +50,8 @@ class NodeProcess:
 
     def stop(self, sig: int = signal.SIGINT, timeout: float = 10.0) -> int:
         if self.proc.poll() is None:
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.killpg(self.proc.pid, sig)
-            except ProcessLookupError:
-                pass
             try:
                 self.proc.wait(timeout=timeout)
             except subprocess.TimeoutExpired:
@@ -67,7 +66,9 @@ def launch(tmp_path: Path) -> Iterator[Callable[..., NodeProcess]]:
     """Start ``ros2 run pkg exe`` with ROS parameters; every process is stopped at teardown."""
     started: list[NodeProcess] = []
 
-    def _launch(package: str, executable: str, *args: str, params: dict | None = None) -> NodeProcess:
+    def _launch(
+        package: str, executable: str, *args: str, params: dict | None = None
+    ) -> NodeProcess:
         cmd = ["ros2", "run", package, executable, *args]
         if params:
             cmd.append("--ros-args")

@@ -57,4 +57,6 @@ def test_benchmark_rejects_unknown_episode_ids(short_suite, tmp_path):
 
     suite_path, _ = short_suite
     with pytest.raises(SystemExit, match="unknown episode id"):
-        benchmark.main(["--suite", str(suite_path), "--episode-ids", "nope", "--out", str(tmp_path)])
+        benchmark.main(
+            ["--suite", str(suite_path), "--episode-ids", "nope", "--out", str(tmp_path)]
+        )

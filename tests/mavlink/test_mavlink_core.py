@@ -178,6 +178,8 @@ def test_bad_input_from_the_vehicle_is_dropped(autopilot, flying):
     emulator.send_stale_positions(count=10, age_s=2.0, offset_m=100.0)
     time.sleep(0.2)
     assert bridge.status().counters["out_of_order"] >= 10
+    # On a loaded machine the burst can outlast pose_timeout_s: wait for fresh telemetry.
+    assert wait_until(lambda: bridge.status().state == "HOLD" and bridge.pose() is not None, 3.0)
     decision = bridge.submit_delta(2.0, 0.0, 0.0, 0.0)
     assert decision.accepted
     assert decision.target.x == pytest.approx(truth[0] + 2.0, abs=0.3)  # the true pose, not +100 m

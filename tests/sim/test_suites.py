@@ -119,3 +119,24 @@ def test_cli_generate_grades_and_writes_a_valid_suite(tmp_path):
     assert ep.map_family == "suburb" and ep.difficulty == grade(ep.occ_rate)
     assert suite_main(["show", str(out), "--episodes"]) == 0
     assert suite_main(["generate", "--family", "nowhere", "--seeds", "0:1", "--out", str(out)]) == 2
+
+
+def test_shipped_episode_regenerates_from_its_seed(seen):
+    from cosfly_sim.env import TrackingEnv
+    from cosfly_sim.generation import grade_candidate
+
+    ep = seen.by_grade()["Medium"][0]
+    env = TrackingEnv(render=False)
+    try:
+        again = grade_candidate(
+            env, "seen-test", ep.map_family, ep.map_seed, ep.seed, ep.planned_frames
+        ).spec
+    finally:
+        env.close()
+    assert again.route == ep.route and again.start_pose == ep.start_pose
+    assert (again.difficulty, again.occ_rate, again.occ_streak_s) == (
+        ep.difficulty,
+        ep.occ_rate,
+        ep.occ_streak_s,
+    )
+    assert again.prompt == ep.prompt

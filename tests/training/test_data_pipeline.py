@@ -168,3 +168,17 @@ def test_malformed_jsonl_lines_are_reported_with_file_and_line(data_copy):
         read_jsonl(path, "track", strict=True)
     with pytest.raises(DataError, match="no usable track samples"):
         SampleDataset(data_copy, [path], "track", CosFlyVLAConfig.tiny(), sources=("nothing",))
+
+
+def test_predicted_history_form_repeats_the_previous_decision_truth(data_root):
+    rows, _ = read_jsonl(data_root / "samples" / "sft.jsonl", "track")
+    sample = next(s for s in rows if s.row["extra"]["end_frame"] >= 9)
+    extra = sample.row["extra"]
+    record = TrajectoryRecord.load(data_root / "trajectories" / extra["trajectory_id"])
+    prev = record.frames[extra["end_frame"] - 5]
+    window = sample_window(data_root, sample, predicted=True)
+    assert np.array_equal(window.boxes, np.tile(np.float32(prev.bbox), (4, 1)))
+    assert window.visible.tolist() == [prev.visible] * 4
+    data = SampleDataset(data_root, [data_root / "samples" / "sft.jsonl"], "track",
+                         CosFlyVLAConfig.tiny(), predicted_history_p=0.5, seed=1)  # fmt: skip
+    assert 0 < data.predicted.sum() < len(data)

@@ -103,23 +103,25 @@ def test_objective_equals_model_forward_with_the_same_noise(data_root):
         assert torch.allclose(got[key], getattr(expected, key), atol=1e-5), key
 
 
-def test_ddp_two_processes_give_the_same_loss_as_one(data_root, tmp_path):
-    one = tmp_path / "one"
-    run_stage("sft-natural", stage_config("sft-natural", data_root, one), progress=False)
+def test_ddp_two_processes_give_the_same_loss_as_one(all_stages, data_root, tmp_path):
+    """`cosfly-train all` under torchrun with 2 gloo ranks (the data stage is skipped: the
+    samples exist) against the 1-process runs of the same configs, stage by stage."""
     two = tmp_path / "two"
     env = dict(os.environ, OMP_NUM_THREADS="1")
     args = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
             "--master_port", str(29500 + os.getpid() % 1000), "-m", "cosfly_policy.training.cli",
-            "sft-natural", "--data", str(data_root), "--out", str(two), "--quiet",
+            "all", "--data", str(data_root), "--out", str(two), "--quiet",
             *[f"--set={k}={v}" for k, v in TINY.items()]]  # fmt: skip
-    proc = subprocess.run(args, env=env, capture_output=True, text=True, timeout=240)
+    proc = subprocess.run(args, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    a = [json.loads(x) for x in (one / "sft-natural" / "loss.jsonl").read_text().splitlines()]
-    b = [json.loads(x) for x in (two / "sft-natural" / "loss.jsonl").read_text().splitlines()]
-    assert len(a) == len(b) == 2
-    for ra, rb in zip(a, b, strict=True):  # step 2 also checks the synchronised update
-        for key in ("total", "act", "box", "vis"):
-            assert abs(ra[key] - rb[key]) < 1e-4 * max(1.0, abs(ra[key])), (key, ra, rb)
+    for stage in STAGES:
+        a = [json.loads(x) for x in (all_stages / stage / "loss.jsonl").read_text().splitlines()]
+        b = [json.loads(x) for x in (two / stage / "loss.jsonl").read_text().splitlines()]
+        assert len(a) == len(b) == 2, stage
+        for ra, rb in zip(a, b, strict=True):  # step 2 also checks the synchronised update
+            for key in ("total", "act", "box", "vis", "lm"):
+                if key in ra:
+                    assert abs(ra[key] - rb[key]) < 1e-4 * max(1.0, abs(ra[key])), (stage, key)
 
 
 def test_resuming_with_a_different_config_fails_naming_the_field(all_stages, data_root):
@@ -141,7 +143,7 @@ def test_an_interrupted_stage_resumes_from_its_last_checkpoint(data_root, tmp_pa
     torch.save(state, d / "state.pt")
     run_stage("sft-warmup", cfg, progress=False)
     steps = [json.loads(x)["step"] for x in (d / "loss.jsonl").read_text().splitlines()]
-    assert steps == [1, 2, 3, 3]
+    assert steps == [1, 2, 3]  # the row of the lost step 3 was replaced, not duplicated
 
 
 def test_cli_config_layers_and_errors(tmp_path, capsys):

@@ -64,10 +64,14 @@ def test_every_message_round_trips_between_processes(echo_peer, ros_node):
         for msg in samples:
             publishers[type(msg)].publish(msg)
 
-    publish_all()
-    assert ros_node.spin_until(all_echoed, timeout=20), (
-        f"echoes: { {t.__name__: len(v) for t, v in received.items()} }"
-    )
+    # Volatile topics drop what is published before both directions have matched, so
+    # publish again until every echo is back.
+    deadline = 30.0
+    for _ in range(int(deadline)):
+        publish_all()
+        if ros_node.spin_until(all_echoed, timeout=1.0):
+            break
+    assert all_echoed(), f"echoes: { {t.__name__: len(v) for t, v in received.items()} }"
     for msg in samples:
         assert_msgs_equal(msg, received[type(msg)][0])
 

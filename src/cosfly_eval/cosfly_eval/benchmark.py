@@ -22,7 +22,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -243,8 +243,12 @@ class StatusWatcher:
         self.thread.join(timeout=2)
 
 
-def fly(run: Run, args: argparse.Namespace, bar: tqdm) -> None:
-    """Fly ``run.episode_ids`` through the bridge, tracker and recorder processes."""
+def fly(run: Run, args: argparse.Namespace, bar: tqdm, on_tick: Callable | None = None) -> None:
+    """Fly ``run.episode_ids`` through the bridge, tracker and recorder processes.
+
+    ``on_tick(processes, finished)``, if given, is called twice a second with the node
+    processes by name and the ids of the episodes finished so far (the soak benchmark
+    samples their memory)."""
     run.logs.mkdir(parents=True, exist_ok=True)
     run.bags.mkdir(parents=True, exist_ok=True)
     domain = _domain_id(run.seed)
@@ -298,6 +302,11 @@ def fly(run: Run, args: argparse.Namespace, bar: tqdm) -> None:
     try:
         while bridge.poll() is None and time.monotonic() < deadline:
             time.sleep(0.5)
+            if on_tick is not None:
+                on_tick(
+                    {"bridge": bridge, "tracker": tracker, "recorder": recorder},
+                    set(watcher.finished),
+                )
             finished = len(set(watcher.finished) & set(run.episode_ids))
             if finished > done_before:
                 bar.update(finished - done_before)

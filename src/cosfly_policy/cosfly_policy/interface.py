@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
-
 from cosfly_sim.limits import ACTION_HORIZON, HISTORY_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
 
 

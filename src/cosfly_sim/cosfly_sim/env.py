@@ -78,6 +78,13 @@ class World:
 
 
 class TrackingEnv:
+    """One PyBullet client (DIRECT, no GUI) running one episode at a time.
+
+    render=False skips the camera (truth and rays are still computed), which is how suites
+    are graded. seed_offset changes the distractors' routes and clothing without touching
+    the target, its route or the prompt (suites are graded with seed_offset=0).
+    """
+
     def __init__(
         self, render: bool = True, seed_offset: int = 0, camera: CameraIntrinsics = DEFAULT_CAMERA
     ):
@@ -294,12 +301,14 @@ class TrackingEnv:
 
 
 def expert_rollout(
-    spec: EpisodeSpec, env: TrackingEnv | None = None
+    spec: EpisodeSpec, env: TrackingEnv | None = None, stop=None
 ) -> tuple[np.ndarray, list[FrameTruth], str]:
     """Fly the expert through a whole episode without rendering.
 
     Returns the (F, 4) pose path (padded with the last pose if it ended early), the truth
     of every executed frame and the name of what it collided with ("" if nothing).
+    ``stop(truths) -> bool``, called after every step, may end the rollout early (the
+    suite generator stops once an episode can only land in grades it no longer needs).
     """
     own = env is None
     env = env or TrackingEnv(render=False)
@@ -307,6 +316,8 @@ def expert_rollout(
         frames = env.reset(spec)
         while not env.done:
             frames += env.step(env.expert_chunk(horizon=1)[0]).frames
+            if stop is not None and stop([f.truth for f in frames]):
+                break
         poses = [f.uav_pose for f in frames]
         while len(poses) < spec.planned_frames:
             poses.append(poses[-1])

@@ -3,8 +3,9 @@
 Privileged: it knows the target's whole future (its route, speed and stops) and the map.
 At the first call of an episode it computes, by dynamic programming backwards in time, a
 cost-to-go V_k over a lattice of candidate UAV positions around the target at every
-decision time (rings of radii around the stand-off, 10 degree bearings, altitude levels one
-step apart). A node's cost is
+decision time (rings around the target at 17-32 m every 10 degrees, plus points on the
+road centre lines, which is where a follower fits in narrow streets; altitude levels one
+vertical step apart). A node's cost is
 
 - line of sight: the paper's blocking rule on rays from the node to the target's centre,
   head and feet at the layer time and to its centre one second earlier;
@@ -18,7 +19,9 @@ keep line of sight around corners and behind occluders, not just now.
 Executing from any state (on or off the lattice): candidate deltas (a grid inside the
 limits plus every reachable lattice node) are flown through the vehicle's own dynamics
 (``uav.simulate_steps``, momentum included); those whose whole path clears the inflated
-obstacles are scored by a soft look-up of V at where they end, and the best is taken. A
+obstacles (and leave room to stop in a following hold step) are scored by a soft look-up
+of V at where they end plus a penalty for losing the target from the image, and the
+best is taken. A
 chunk of H_a = 8 chains this step by step. The first delta is what the receding-horizon
 controller executes; the rollout is deterministic, so the expert path can be recomputed.
 """

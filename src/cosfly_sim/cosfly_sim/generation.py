@@ -8,13 +8,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from .env import TrackingEnv, expert_rollout, target_appearance
-from .episode import EpisodeSpec, grade, occ_streak_seconds
+from .episode import GRADES, EpisodeSpec, grade, occ_streak_seconds
 from .expert import ExpertPlanner
 from .limits import FRAME_DT
 from .world.routes import RouteWalker, sample_route
 from .world.scene import prop_boxes
 
 MAX_OCC_RATE = 0.70
+GRADE_RANGES = {"Easy": (0.0, 0.05), "Medium": (0.05, 0.20), "Hard": (0.20, MAX_OCC_RATE + 1e-9)}
 
 
 @dataclass
@@ -128,12 +129,28 @@ def grade_candidate(
     seed: int,
     planned_frames: int = 180,
     route_choices: int = 1,
+    needed: tuple[str, ...] = GRADES,
 ) -> Graded:
-    """Sample, roll out the expert without rendering, grade; drop collisions and > 70%."""
+    """Sample, roll out the expert without rendering, grade; drop collisions and > 70%.
+
+    ``needed``: the grades still wanted; the rollout stops early (reason "not needed") as
+    soon as its final occ_rate can no longer fall in one of them."""
+
+    def hopeless(truths) -> bool:
+        occ = sum(t.occluded for t in truths)
+        lo, hi = occ / planned_frames, (occ + planned_frames - len(truths)) / planned_frames
+        if lo > MAX_OCC_RATE:
+            return True
+        return not any(GRADE_RANGES[g][0] <= hi and lo < GRADE_RANGES[g][1] for g in needed)
+
     spec = sample_spec(env, suite, family, map_seed, seed, planned_frames, route_choices)
-    path, truths, collided = expert_rollout(spec, env)
+    path, truths, collided = expert_rollout(
+        spec, env, stop=hopeless if set(needed) != set(GRADES) else None
+    )
     occ = [t.occluded for t in truths]
     occ_rate = float(np.mean(occ)) if occ else 1.0
+    if len(truths) < planned_frames and not collided and hopeless(truths):
+        return Graded(None, "not needed (stopped early)", occ_rate)
     if collided:
         return Graded(None, f"expert collided with {collided}", occ_rate)
     if len(truths) < planned_frames:

@@ -59,11 +59,11 @@ RECIPES: dict[str, list[dict]] = {
         for i, fam in enumerate(UNSEEN_FAMILIES)
     ],
     "train": [
-        dict(suite="train", family=SEEN_FAMILY, maps=SEEN_MAPS, natural=128, first_seed=20000)
+        dict(suite="train", family=SEEN_FAMILY, maps=SEEN_MAPS, natural=200, first_seed=20000)
     ],
     "rl": [
-        dict(suite="rl-train", family=SEEN_FAMILY, maps=RL_MAPS, natural=121, first_seed=30000),
-        dict(suite="rl-test", family=SEEN_FAMILY, maps=RL_MAPS, natural=44, first_seed=40000),
+        dict(suite="rl-train", family=SEEN_FAMILY, maps=RL_MAPS, natural=440, first_seed=30000),
+        dict(suite="rl-test", family=SEEN_FAMILY, maps=RL_MAPS, natural=110, first_seed=40000),
     ],
 }
 
@@ -147,15 +147,13 @@ def build(name: str, out: Path, workers: int) -> Suite:
             seeds = range(part["first_seed"], part["first_seed"] + part["natural"])
             got, stats = natural(part["suite"], part["family"], part["maps"], seeds, workers)
         number(got, part["suite"])
-        if name == "unseen-test":  # ids unique over the three families
-            pass
         specs += got
         parts.append({k: v for k, v in part.items()} | {"stats": stats})
         print(
             f"  {part['suite']}/{part['family']}: {len(got)} episodes, {json.dumps(stats)}",
             flush=True,
         )
-    if name == "unseen-test":
+    if name == "unseen-test":  # one id sequence over the three families
         number(specs, "unseen-test")
     meta = {"recipe": parts, "wall_seconds": round(time.time() - t0, 1)}
     suite = Suite(name, SUITE_VERSION, specs, meta)

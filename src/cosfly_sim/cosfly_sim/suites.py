@@ -146,6 +146,7 @@ class Task:
     seed: int
     planned_frames: int = 180
     route_choices: int = 1
+    needed: tuple[str, ...] = GRADES
 
 
 def _grade_tasks(tasks: list[Task]) -> list[tuple[Task, Graded]]:
@@ -158,7 +159,14 @@ def _grade_tasks(tasks: list[Task]) -> list[tuple[Task, Graded]]:
         for task in tasks:
             t0 = time.process_time()
             graded = grade_candidate(
-                env, task.suite, task.family, task.map_seed, task.seed, task.planned_frames
+                env,
+                task.suite,
+                task.family,
+                task.map_seed,
+                task.seed,
+                task.planned_frames,
+                task.route_choices,
+                task.needed,
             )
             graded.seconds = time.process_time() - t0
             out.append((task, graded))
@@ -207,15 +215,21 @@ def candidate_tasks(
     map_seeds: Iterable[int],
     seeds: Iterable[int],
     biased: bool = False,
+    needed: tuple[str, ...] = GRADES,
 ) -> list[Task]:
     """Candidates sorted by map, so workers reuse maps; seeds cycle over the maps.
-    ``biased``: odd seeds pick the most occluder-exposed of 6 routes."""
+
+    ``biased``: odd seeds (all seeds once Easy is no longer needed) pick the most
+    occluder-exposed of 6 routes. ``needed``: grades still wanted (early stop)."""
     families, map_seeds = list(families), list(map_seeds)
     tasks = []
     for i, seed in enumerate(seeds):
         fam = families[i % len(families)]
         ms = map_seeds[(i // len(families)) % len(map_seeds)]
-        tasks.append(Task(suite, fam, ms, seed, route_choices=6 if biased and seed % 2 else 1))
+        hard_route = biased and (seed % 2 == 1 or "Easy" not in needed)
+        tasks.append(
+            Task(suite, fam, ms, seed, route_choices=6 if hard_route else 1, needed=tuple(needed))
+        )
     return sorted(tasks, key=lambda t: (t.family, t.map_seed, t.seed))
 
 
@@ -244,8 +258,11 @@ def fill_quota(
     while any(len(kept[g]) < n for g, n in quota.items()) and stats["candidates"] < max_candidates:
         seeds = range(seed, seed + batch)
         seed += batch
+        needed = tuple(g for g in GRADES if len(kept[g]) < quota.get(g, 0))
         for task, graded in grade_all(
-            candidate_tasks(suite, [family], map_seeds, seeds), workers, progress=False
+            candidate_tasks(suite, [family], map_seeds, seeds, biased, needed),
+            workers,
+            progress=False,
         ):
             stats["candidates"] += 1
             stats["cpu_seconds"] += graded.seconds

@@ -139,15 +139,16 @@ def simulate_steps(
     limits: UavLimits = UAV_LIMITS,
     dt: float = SUBSTEP_DT,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Vectorised translation part of WaypointFollower for N candidate deltas of one step.
+    """Vectorised translation part of WaypointFollower for N candidate steps.
 
-    position, velocity: (3,) now; deltas: (N, 3) already clamped. Returns the substep
-    positions (N, S, 3) and the final velocities (N, 3), S = STEP_DT / dt. The planner uses
-    it to check the path the vehicle will really fly, momentum included.
+    position, velocity: (3,) shared or (N, 3) per candidate; deltas: (N, 3), already
+    clamped. Returns the substep positions (N, S, 3) and the final velocities (N, 3),
+    S = STEP_DT / dt. The planner uses it to check the path the vehicle will really fly,
+    momentum included.
     """
     n = len(deltas)
-    pos = np.repeat(np.asarray(position, dtype=np.float64)[None, :], n, axis=0)
-    vel = np.repeat(np.asarray(velocity, dtype=np.float64)[None, :], n, axis=0)
+    pos = np.array(np.broadcast_to(np.asarray(position, dtype=np.float64), (n, 3)))
+    vel = np.array(np.broadcast_to(np.asarray(velocity, dtype=np.float64), (n, 3)))
     start = pos.copy()
     steps = int(round(STEP_DT / dt))
     out = np.empty((n, steps, 3))
@@ -180,29 +181,4 @@ def simulate_steps_from(
     dt: float = SUBSTEP_DT,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A hold step (zero delta) from N states at once: positions, velocities (N, 3)."""
-    n = len(positions)
-    out = np.empty((n, int(round(STEP_DT / dt)), 3))
-    final = np.empty((n, 3))
-    # The hold step's reference is fixed, so each state can reuse simulate_steps's maths
-    # with a zero delta; vectorise over states by stepping them together.
-    pos = np.asarray(positions, dtype=np.float64).copy()
-    vel = np.asarray(velocities, dtype=np.float64).copy()
-    start = pos.copy()
-    for k in range(out.shape[1]):
-        v_des = POSITION_GAIN * (start - pos)
-        sp = np.hypot(v_des[:, 0], v_des[:, 1])
-        v_des[:, :2] *= np.where(
-            sp > limits.max_speed_xy, limits.max_speed_xy / np.maximum(sp, 1e-12), 1.0
-        )[:, None]
-        v_des[:, 2] = np.clip(v_des[:, 2], -limits.max_speed_z, limits.max_speed_z)
-        dv = v_des - vel
-        a = np.hypot(dv[:, 0], dv[:, 1])
-        amax = limits.max_accel_xy * dt
-        dv[:, :2] *= np.where(a > amax, amax / np.maximum(a, 1e-12), 1.0)[:, None]
-        dv[:, 2] = np.clip(dv[:, 2], -limits.max_accel_z * dt, limits.max_accel_z * dt)
-        vel = vel + dv
-        pos = pos + vel * dt
-        pos[:, 2] = np.clip(pos[:, 2], limits.min_altitude, limits.max_altitude)
-        out[:, k] = pos
-    final[:] = vel
-    return out, final
+    return simulate_steps(positions, velocities, np.zeros((len(positions), 3)), limits, dt)

@@ -29,6 +29,10 @@ class CosFlyVLAPolicy:
     seed:        seeds the random init and the flow noise; ``reset`` restarts the noise
                  stream, so an episode replays identically.
     think:       greedily generate a <think> block before the meta-query spans.
+    num_threads: if set, ``torch.set_num_threads`` for this process. On a 2-core machine
+                 shared with the simulator, 1 thread is much faster than 2: two OpenMP
+                 threads competing with other busy processes stall at every barrier
+                 (measured: p50 41 ms with 1 thread vs 227 ms with 2 under load ~5).
     """
 
     name = "cosfly-vla"
@@ -42,7 +46,10 @@ class CosFlyVLAPolicy:
         think: bool = False,
         max_think_tokens: int = 64,
         flow_steps: int | None = None,
+        num_threads: int | None = None,
     ) -> None:
+        if num_threads is not None:
+            torch.set_num_threads(num_threads)
         self.device = torch.device(device)
         self.seed = seed
         self.think = think

@@ -187,7 +187,12 @@ class OpenVLAStyle(nn.Module):
         tokens = self.tokenizer.to_bins(targets.chunk.to(dev)).flatten(1)  # (B, 32)
         logits = self.decoder.teacher_forced_logits(z["act"], tokens)
         act = F.cross_entropy(logits.transpose(1, 2), tokens, reduction="none").mean(1)
-        box = box_loss(self.box_head(z["box"]), targets.box.to(dev), self.config.vla.loss.giou)
+        box = box_loss(
+            self.box_head(z["box"]),
+            targets.box.to(dev),
+            l1_weight=self.config.vla.loss.box_l1,
+            giou_weight=self.config.vla.loss.giou,
+        )
         vis = visibility_loss(self.vis_head(z["vis"]), targets.visible.to(dev))
         no_lm = torch.zeros((), device=dev)  # this baseline has no think block
         return total_loss(

@@ -8,6 +8,9 @@ Examples::
     cosfly-train rl --set ray=ray://head:10001 --set workers=16   # on a Ray cluster
     cosfly-train rl --set env=toy --set iterations=5          # no simulator (smoke test)
 
+On a cluster every node needs this workspace's environment (the same venv and sourced
+install as locally); workers import cosfly_policy and cosfly_sim.
+
 Outputs in ``out_dir`` (default runs/rl): log.jsonl, curves.png, resumable checkpoints and,
 for CosFly-VLA, ``model/`` (a cosfly-vla checkpoint usable with ``make_policy``).
 """

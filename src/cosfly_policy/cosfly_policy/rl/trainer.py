@@ -186,10 +186,12 @@ class EGFPOTrainer:
                              self.iteration, out.approx_kl, cfg.kl_limit, stats.gradient_steps)  # fmt: skip
                     break
                 if not torch.isfinite(out.loss):
-                    log.warning(
-                        "iteration %d: non-finite loss; skipping the update", self.iteration
-                    )
-                    return UpdateStats(skipped=True, reason="non-finite loss")
+                    # Weights already stepped stay (and get a new version); none: skipped.
+                    log.warning("iteration %d: non-finite loss after %d steps; stopping the "
+                                "update", self.iteration, stats.gradient_steps)  # fmt: skip
+                    stats.early_stop, stats.reason = True, "non-finite loss"
+                    stats.skipped = stats.gradient_steps == 0
+                    break
                 self.optimizer.zero_grad(set_to_none=True)
                 out.loss.backward()
                 torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)

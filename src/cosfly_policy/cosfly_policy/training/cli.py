@@ -19,11 +19,13 @@ import argparse
 import dataclasses
 import json
 import logging
+import os
 import shutil
 import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from cosfly_policy.training.stages import STAGE_CONFIGS, STAGES, DataConfig
@@ -124,8 +126,10 @@ def run_data(cfg: DataConfig, progress: bool = True) -> dict:
     except (FileNotFoundError, ValueError) as exc:
         raise SystemExit(f"data: suite {cfg.suite!r}: {exc}") from exc
     specs = list(suite.episodes)
-    if cfg.episodes:
-        specs = specs[: cfg.episodes]
+    if 0 < cfg.episodes < len(specs):
+        # evenly spaced, so a subset still covers every map of the split
+        picks = np.linspace(0, len(specs) - 1, cfg.episodes).round().astype(int)
+        specs = [specs[i] for i in sorted(set(picks.tolist()))]
     if cfg.planned_frames:
         for spec in specs:
             spec.planned_frames = cfg.planned_frames
@@ -199,11 +203,16 @@ def main(argv: list[str] | None = None) -> int:
                              sort_keys=False))  # fmt: skip
         return 0
     torch.set_num_threads(max(1, torch.get_num_threads()))
+    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     try:
         last = None
         for stage in stages:
             cfg = configs[stage]
             if stage == "data":
+                if distributed:  # rollouts are parallel already; N ranks would collide
+                    if args.command == "data" or not (Path(cfg.data_dir) / "samples").is_dir():
+                        raise SystemExit("data: run `cosfly-train data` without torchrun first")
+                    continue
                 run_data(cfg, progress)
             else:
                 last = run_training(stage, cfg, progress)

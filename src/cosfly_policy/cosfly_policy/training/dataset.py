@@ -141,17 +141,28 @@ def load_frame(path: Path) -> np.ndarray:
     return array
 
 
-def sample_window(root: Path, sample: Sample, frames: list[np.ndarray] | None = None) -> Window:
-    """The ``interface.Window`` of a sample (what the tracker would have built live)."""
+def sample_window(
+    root: Path, sample: Sample, frames: list[np.ndarray] | None = None, predicted: bool = False
+) -> Window:
+    """The ``interface.Window`` of a sample (what the tracker would have built live).
+
+    predicted: build the history as the tracker's predicted-history protocol does (the
+    previous decision's box and visibility repeated over the K-1 history slots), from the
+    sample's ``prev_box`` / ``prev_visible``."""
     extra = sample.row["extra"]
     if frames is None:
         frames = [load_frame(Path(root) / p) for p in sample.row["images"]]
+    boxes = np.asarray(extra["boxes"], np.float32)
+    visible = np.asarray(extra["visible"], bool)
+    if predicted and "prev_box" in extra:
+        boxes = np.tile(np.asarray(extra["prev_box"], np.float32), (HISTORY_FRAMES - 1, 1))
+        visible = np.full(HISTORY_FRAMES - 1, bool(extra.get("prev_visible")), bool)
     return Window(
         frames=np.stack(frames),
         prompt=extra.get("prompt") or extra.get("question", ""),
         poses=np.asarray(extra["poses"], np.float64),
-        boxes=np.asarray(extra["boxes"], np.float32),
-        visible=np.asarray(extra["visible"], bool),
+        boxes=boxes,
+        visible=visible,
         step=int(extra.get("end_frame", 0)) // HISTORY_FRAMES,
     )
 
@@ -165,6 +176,7 @@ class SampleDataset:
     def __init__(
         self, root: Path, files: list[Path], kind: str, config: CosFlyVLAConfig,
         strict: bool = False, sources: tuple[str, ...] | None = None, cache_frames: int = 256,
+        predicted_history_p: float = 0.0, seed: int = 0,
     ) -> None:  # fmt: skip
         self.root, self.kind, self.config, self.strict = Path(root), kind, config, strict
         self.samples: list[Sample] = []
@@ -183,6 +195,9 @@ class SampleDataset:
         self.problems: list[str] = []
         self._cache: OrderedDict[str, np.ndarray] = OrderedDict()
         self._cache_size = cache_frames
+        # A fixed, seeded subset of the samples is shown in the predicted-history form.
+        draws = np.random.default_rng([seed, 17]).random(len(self.samples))
+        self.predicted = draws < predicted_history_p
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -207,7 +222,7 @@ class SampleDataset:
     def item(self, index: int) -> tuple[ModelInputs, Targets]:
         sample = self.samples[index]
         frames = [self._frame(p) for p in sample.row["images"]]
-        window = sample_window(self.root, sample, frames)
+        window = sample_window(self.root, sample, frames, bool(self.predicted[index]))
         cfg = self.config
         inputs = process_window(window, cfg.processing, cfg.scales)
         extra = sample.row["extra"]

@@ -82,6 +82,10 @@ def _window_fields(record: TrajectoryRecord, w: WindowIndex, poses: np.ndarray, 
         "bucket": bucket,
         "n_invisible": w.n_invisible,
         "n_invisible_history": w.n_invisible_history,
+        # The tracker's predicted-history protocol feeds back the previous decision's
+        # answer (about frame end - 5); a perfect one is the truth there.
+        "prev_box": _r(frames[end - 5].bbox if end >= 5 else [0.0] * 4),
+        "prev_visible": bool(frames[end - 5].visible) if end >= 5 else False,
     }
 
 

@@ -34,7 +34,8 @@ class DataConfig:
     """``cosfly-train data``: expert rollouts -> trajectories, samples, statistics."""
 
     suite: str = "train"  # a suite name or a suite JSON file (cosfly_sim.suites.load_suite)
-    episodes: int = 0  # use the first N episodes of the suite (0: all)
+    episodes: int = 64  # N evenly spaced episodes of the suite (0: all); 64 of the 128
+    # train episodes keep `cosfly-train all` within ~2 h on a 2-core machine
     planned_frames: int = 0  # override the episodes' length (0: keep)
     workers: int = 2  # rollout processes, one TrackingEnv each
     data_dir: str = "data"
@@ -65,25 +66,31 @@ class StageConfig:
     lambda_lm: float = 0.0
     strict_data: bool = False  # True: the first bad sample is an error, not a skip
     max_bad_fraction: float = 0.05  # more skipped samples than this fails the stage
+    predicted_history_p: float = 0.0  # share of track samples given the tracker's
+    # predicted-history form (previous answer repeated; DESIGN.md section 8), 0 = truth only
     ckpt_every: int = 50
     device: str = "cpu"
 
 
+# Step counts of the shipped default: 1,450 steps x 16 = 23k samples, ~50-100 min of the
+# 2-core machine at the 4-8 samples/s bench/train_speed.py measures (docs/benchmarks.md).
+
+
 @dataclass
 class CPTConfig(StageConfig):
-    steps: int = 300
+    steps: int = 200
     lr: float = 1e-3
 
 
 @dataclass
 class WarmupConfig(StageConfig):
-    steps: int = 300
+    steps: int = 200
     lr: float = 2e-3
 
 
 @dataclass
 class NaturalConfig(StageConfig):
-    steps: int = 600
+    steps: int = 500
     lr: float = 5e-4
 
 
@@ -100,7 +107,7 @@ class HardConfig(StageConfig):
 
 @dataclass
 class CoTConfig(StageConfig):
-    steps: int = 200
+    steps: int = 150
     lr: float = 2e-4
     lambda_lm: float = 0.1
 
@@ -141,7 +148,10 @@ def set_trainable(model, stage: str, cfg: StageConfig) -> list[str]:
     for name, p in model.named_parameters():
         train = False
         if stage == "cpt":
+            # The meta-query slots come after the answer tokens, so the LM loss cannot
+            # reach them (and DDP insists every trainable parameter gets a gradient).
             train = name.startswith("backbone.") and "lora_" not in name
+            train = train and not name.startswith(("backbone.queries", "backbone.query_embed"))
         else:
             train = name.startswith(heads) or name.startswith(queries)
             if stage in ("sft-natural", "sft-hard", "cot"):

@@ -25,7 +25,7 @@ import math
 from collections import Counter
 
 import numpy as np
-from cosfly_sim.limits import FRAME_DT, HISTORY_FRAMES, IMAGE_WIDTH, STANDOFF_M
+from cosfly_sim.limits import FRAME_DT, HISTORY_FRAMES, STANDOFF_M
 
 from cosfly_policy.training.records import FrameInfo
 
@@ -135,8 +135,7 @@ def write_trace(frames: list[FrameInfo], end: int, chunk: np.ndarray) -> str:
         heading = math.atan2(vel[1], vel[0])
         vf, vl = body_frame(vel[0], vel[1], uav[3])
         parts.append(
-            f"it walks {compass(heading)} at {speed:.1f} m/s, "
-            f"moving {bearing_words(vf, vl)} relative to the drone."
+            f"it walks {compass(heading)} at {speed:.1f} m/s, moving {bearing_words(vf, vl)}."
         )
 
     ref = frames[last] if last is not None else now
@@ -155,17 +154,12 @@ def write_trace(frames: list[FrameInfo], end: int, chunk: np.ndarray) -> str:
         moves.append(f"{'forward' if f > 0 else 'backward'} {abs(f):.0f} m")
     if abs(lft) >= 0.5:
         moves.append(f"{'left' if lft > 0 else 'right'} {abs(lft):.0f} m")
-    if abs(step[2]) >= 0.3:
+    if abs(step[2]) >= 0.5:
         moves.append(f"{'climb' if step[2] > 0 else 'descend'} {abs(step[2]):.0f} m")
     turn = math.degrees(float(total[3]))
     if abs(turn) >= 5:
         moves.append(f"turn {'left' if turn > 0 else 'right'} {abs(turn):.0f} degrees")
     plan = ", ".join(moves) if moves else "hold position"
     goal = "keep the line of sight" if now.visible else "recover the line of sight"
-    parts.append(f"plan: {plan}, {goal} and keep the {STANDOFF_M:.0f} m stand-off.")
+    parts.append(f"plan: {plan}, {goal}, keep {STANDOFF_M:.0f} m.")
     return " ".join(parts)
-
-
-def image_column(bbox: list[float]) -> float:
-    """Box centre in pixels from the left edge of the 640 px image."""
-    return (bbox[0] + bbox[2]) / 2 / 1000.0 * IMAGE_WIDTH

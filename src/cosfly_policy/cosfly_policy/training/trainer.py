@@ -23,6 +23,7 @@ import json
 import logging
 import os
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +38,7 @@ from cosfly_policy.models.cosfly_vla.checkpoint import (
 )
 from cosfly_policy.models.cosfly_vla.configuration import config_differences
 from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
-from cosfly_policy.training.buckets import CurriculumSampler, CurriculumWeights
+from cosfly_policy.training.buckets import BUCKETS, CurriculumSampler, CurriculumWeights
 from cosfly_policy.training.dataset import DataError, SampleDataset
 from cosfly_policy.training.objective import Objective, reduce_for_log, sample_noise
 from cosfly_policy.training.samples import SAMPLES_DIR
@@ -102,9 +103,11 @@ def _datasets(stage: str, cfg: StageConfig, config) -> SampleDataset:
     if stage == "cpt":
         return SampleDataset(root, [samples / "cpt.jsonl"], "cpt", config, cfg.strict_data)
     if stage == "cot":
-        return SampleDataset(root, [samples / "cot.jsonl"], "cot", config, cfg.strict_data)
+        return SampleDataset(root, [samples / "cot.jsonl"], "cot", config, cfg.strict_data,
+                             predicted_history_p=cfg.predicted_history_p, seed=cfg.seed)  # fmt: skip
     sources = ("sim-expert",) if stage in ("sft-warmup", "sft-natural") else None
-    return SampleDataset(root, [samples / "sft.jsonl"], "track", config, cfg.strict_data, sources)
+    return SampleDataset(root, [samples / "sft.jsonl"], "track", config, cfg.strict_data, sources,
+                         predicted_history_p=cfg.predicted_history_p, seed=cfg.seed)  # fmt: skip
 
 
 def _initial_model(stage: str, cfg: StageConfig, out: Path) -> CosFlyVLA:
@@ -151,12 +154,23 @@ class _Batches:
     def __init__(self, stage: str, data: SampleDataset, cfg: StageConfig) -> None:
         self.n, self.seed, self.size = len(data), cfg.seed, cfg.batch_size
         self.curriculum = None
+        self.bucket_counts: dict[str, int] = {}
         if stage in ("sft-hard", "cot"):
             weights = CurriculumWeights(
                 weights=dict(getattr(cfg, "weights", CurriculumWeights().weights)),
                 long_occ_quota=getattr(cfg, "long_occ_quota", 0.15),
             )
-            self.curriculum = CurriculumSampler(data.buckets(), weights, seed=cfg.seed)
+            labels = data.buckets()
+            self.curriculum = CurriculumSampler(labels, weights, seed=cfg.seed)
+            present = Counter(labels)
+            empty = [b for b in BUCKETS if not present[b]]
+            log.info("%s: windows per bucket %s", stage, dict(present))
+            if empty:  # legal (the mass goes to what exists) but never silent
+                log.warning("%s: empty bucket(s) %s; their sampling mass goes to the others%s",
+                            stage, ", ".join(empty),
+                            " (no long_occ window: the 15% quota is not met)"
+                            if "long_occ" in empty else "")  # fmt: skip
+            self.bucket_counts = {b: present[b] for b in BUCKETS}
 
     def at(self, step: int) -> np.ndarray:
         if self.curriculum is not None:
@@ -219,6 +233,8 @@ def run_stage(stage: str, cfg: StageConfig, progress: bool = True) -> Path:
         optimizer.load_state_dict(state["optimizer"])
         start = int(state["step"])
         log.info("%s: resuming at step %d from %s", stage, start, out)
+        if rank == 0:
+            _truncate_log(out / "loss.jsonl", start)
     objective = Objective(model, "cpt" if stage == "cpt" else "sft")
     wrapped = DistributedDataParallel(objective) if world > 1 else objective
     batches = _Batches(stage, data, cfg)
@@ -235,16 +251,20 @@ def run_stage(stage: str, cfg: StageConfig, progress: bool = True) -> Path:
         indices = batches.at(step)[rank::world]
         batch = data.load(indices)
         seen += len(indices)
-        if sum(data.skipped.values()) > cfg.max_bad_fraction * max(seen, 20):
-            raise DataError(f"{stage}: {sum(data.skipped.values())} of {seen} samples skipped "
-                            f"(over max_bad_fraction {cfg.max_bad_fraction}); first: "
+        # Decided together, so a failing rank never leaves the others waiting in a collective.
+        skipped, total, empty = _sum_over_ranks(
+            [sum(data.skipped.values()), seen, float(batch is None)], world, device
+        )
+        if skipped > cfg.max_bad_fraction * max(total, 20):
+            raise DataError(f"{stage}: {skipped:.0f} of {total:.0f} samples skipped (over "
+                            f"max_bad_fraction {cfg.max_bad_fraction}); first: "
                             f"{data.problems[:3]}")  # fmt: skip
+        if empty:
+            raise DataError(f"{stage}: step {step}: no sample of a rank's batch could be "
+                            f"loaded: {data.problems[-3:]}")  # fmt: skip
         for group in optimizer.param_groups:
             group["lr"] = _lr(step, cfg)
         optimizer.zero_grad(set_to_none=True)
-        if batch is None:
-            raise DataError(f"{stage}: step {step}: no sample of the batch could be loaded: "
-                            f"{data.problems[-3:]}")  # fmt: skip
         inputs, targets, kept = batch
         x0, t = sample_noise(cfg.seed, step, kept, horizon)
         terms = wrapped(inputs, targets, x0, t)
@@ -270,10 +290,30 @@ def run_stage(stage: str, cfg: StageConfig, progress: bool = True) -> Path:
         if cfg.steps <= start:
             _save(model, optimizer, out, stage, start, rank, data)
         (out / "DONE").write_text(json.dumps({"steps": cfg.steps, "skipped": dict(data.skipped),
+                                              "malformed_lines": data.malformed_lines,
+                                              "buckets": batches.bucket_counts,
                                               "problems": data.problems[:20]}, indent=2))  # fmt: skip
     if world > 1:
         dist.barrier()
     return out / "checkpoint"
+
+
+def _sum_over_ranks(values: list[float], world: int, device=None) -> list[float]:
+    if world == 1:
+        return [float(v) for v in values]
+    t = torch.tensor(values, dtype=torch.float64, device=device)  # nccl: a CUDA tensor
+    dist.all_reduce(t)
+    return t.tolist()
+
+
+def _truncate_log(path: Path, last_step: int) -> None:
+    """Drop log rows past the checkpoint a resumed run restarts from."""
+    if not path.is_file():
+        return
+    keep = [
+        x for x in path.read_text().splitlines() if x.strip() and json.loads(x)["step"] <= last_step
+    ]
+    path.write_text("".join(x + "\n" for x in keep))
 
 
 def _save(model, optimizer, out: Path, stage: str, step: int, rank: int, data) -> None:

@@ -1,0 +1,37 @@
+"""``cosfly-train rl``: config overrides, bad fields, the hook in the training CLI."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from cosfly_policy.rl import cli as rl_cli
+from cosfly_policy.rl.trainer import read_log
+from cosfly_policy.training import cli as train_cli
+
+torch.set_num_threads(1)
+
+
+def test_toy_run_through_the_training_cli_and_resume(tmp_path):
+    args = ["rl", "--set", "env=toy", "--set", "iterations=2", "--set", "k=2",
+            "--set", "groups_per_iteration=2", "--out", str(tmp_path), "--quiet"]  # fmt: skip
+    assert train_cli.main(args) == 0
+    assert [r["iteration"] for r in read_log(tmp_path / "log.jsonl")] == [0, 1]
+    # rerun with more iterations: resumes after iteration 1 instead of starting over
+    args[args.index("iterations=2")] = "iterations=3"
+    assert train_cli.main(args) == 0
+    assert [r["iteration"] for r in read_log(tmp_path / "log.jsonl")] == [0, 1, 2]
+    # a changed setting that alters the run's meaning refuses to resume
+    assert train_cli.main([*args, "--set", "sigma=0.5"]) == 2
+
+
+def test_bad_config_is_a_clear_error(tmp_path):
+    with pytest.raises(SystemExit, match="unknown field 'bogus'"):
+        rl_cli.build_config(None, ["bogus=1"], None)
+    with pytest.raises(SystemExit, match="k and groups_per_iteration"):
+        rl_cli.build_config(None, ["k=0"], None)
+    with pytest.raises(SystemExit, match="bad value"):
+        rl_cli.build_config(None, ["sigma=fast"], None)
+    cfg_file = tmp_path / "rl.yaml"
+    cfg_file.write_text("k: 2\nsigma: 0.05\nray: local\n")
+    cfg = rl_cli.build_config(str(cfg_file), ["k=3"], str(tmp_path / "out"))
+    assert (cfg.k, cfg.sigma, cfg.ray, cfg.out_dir) == (3, 0.05, "local", str(tmp_path / "out"))
