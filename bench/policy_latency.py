@@ -61,6 +61,12 @@ def main(argv: list[str] | None = None) -> int:
         default=30,
         help="decisions timed through the ROS tracker node (0: skip)",
     )
+    ap.add_argument(
+        "--qwen-repeats",
+        type=int,
+        default=20,
+        help="decisions of the tiny random Qwen3.5 path to time (0: skip)",
+    )
     args = ap.parse_args(argv)
 
     torch.set_num_threads(args.threads)
@@ -98,6 +104,12 @@ def main(argv: list[str] | None = None) -> int:
 
         node = measure("cosfly-vla", args.checkpoint or "random", steps=args.node_steps)
 
+    qwen = None
+    if args.qwen_repeats > 0:
+        from cosfly_policy.models.cosfly_vla.qwen_tiny import time_tiny_qwen
+
+        qwen = time_tiny_qwen(args.qwen_repeats)
+
     count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
     stats = percentiles(total)
     result = {
@@ -122,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         "threads": args.threads,
         "iters": args.iters,
         "goal_p95_ms": 50.0,
+        "qwen_tiny": qwen,
     }
     if args.json:
         print(json.dumps(result))

@@ -1,8 +1,9 @@
 """``scripts/demo``: fly one seen-test episode with the shipped policy, record it, score it.
 
 The shipped policy is the trained CosFly-VLA checkpoint when the package carries one
-(``cosfly_policy/checkpoints/default``); until then the demo flies the visual-servo
-baseline and says so. Everything goes through the real ROS graph (``scripts/benchmark``).
+(``cosfly_policy/checkpoints/default``); until then the demo flies the privileged expert
+(the reference every other policy is scored against) and says so. ``--policy servo`` flies
+the visual-servo baseline instead. Everything goes through the real ROS graph (``scripts/benchmark``).
 """
 
 from __future__ import annotations
@@ -18,11 +19,11 @@ def shipped_policy() -> tuple[str, str]:
     from cosfly_policy.policies import default_checkpoint
 
     path = default_checkpoint("cosfly-vla")
-    if path is not None and Path(path).exists():
-        return "cosfly-vla", f"the shipped CosFly-VLA checkpoint ({Path(path).name})"
+    if (path / "config.json").is_file():
+        return "cosfly-vla", f"the shipped CosFly-VLA checkpoint ({path.name})"
     return (
-        "servo",
-        "no trained CosFly-VLA checkpoint is shipped yet, so the visual-servo baseline flies",
+        "expert",
+        "no trained CosFly-VLA checkpoint is shipped yet, so the privileged expert flies",
     )
 
 
