@@ -58,3 +58,22 @@ def test_bad_window_raises_for_the_caller_to_hold():
     window.poses[0, 3] = np.inf
     with pytest.raises(ValueError, match="poses"):
         CosFlyVLAPolicy(config=CosFlyVLAConfig.tiny()).predict(window)
+
+
+def test_flow_mean_serving_is_the_euler_integral_from_zero():
+    from cosfly_policy.models.cosfly_vla.processing import process_window
+
+    window = synthetic_window(5)[0]
+    policy = CosFlyVLAPolicy(config=CosFlyVLAConfig.tiny(), seed=4, flow_source="mean")
+    first, second = policy.predict(window).chunk, policy.predict(window).chunk
+    assert np.array_equal(first, second)  # no noise: every call gives the flow mean
+    # The mean is the Euler integral from x0 = 0, whatever the generator holds.
+    model = policy.model
+    inputs = process_window(window, model.config.processing, model.config.scales)
+    cfg = model.config.action_expert
+    zero = torch.zeros((1, cfg.horizon, cfg.action_dim))
+    with torch.no_grad():
+        expected = model.sample(inputs, steps=policy.flow_steps, x0=zero).chunk[0]
+    np.testing.assert_allclose(first, model.normaliser.to_wire(expected), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="flow_source"):
+        CosFlyVLAPolicy(config=CosFlyVLAConfig.tiny(), flow_source="zero")

@@ -27,6 +27,10 @@ parameters:
   history_source  truth: previous boxes/visibility from TargetTruth (the paper's protocol)
                   predicted: the tracker's own last prediction fed back (default truth)
   device          torch device for learned policies                   (default cpu)
+  seed            seed of a learned policy's flow noise (and of an untrained init)
+                                                                      (default 0)
+  threads         torch threads for learned policies; 0 = torch's default. With the
+                  simulator on the same 2 cores, 1 avoids thread-pool stalls (default 0)
   sensor_reliability  best_effort (matches reliable and best-effort publishers) | reliable
                                                                       (default best_effort)
   grace_s         wall seconds to wait for a step's remaining inputs after its newest
@@ -66,7 +70,10 @@ TOPIC_WAYPOINT = "/cosfly/cmd/waypoint"
 TOPIC_VIZ = "/cosfly/viz/boxes"
 
 
-def load_policy(name: str, checkpoint: str, device: str):
+LEARNED = ("cosfly-vla", "openvla-style")
+
+
+def load_policy(name: str, checkpoint: str, device: str, seed: int = 0):
     """(policy, "") or (None, a readable reason). Never raises."""
     if name not in POLICIES:
         return None, f"unknown policy {name!r}; expected one of {', '.join(POLICIES)}"
@@ -75,6 +82,8 @@ def load_policy(name: str, checkpoint: str, device: str):
 
         if name == "expert":
             return make_policy(name), ""
+        if name in LEARNED:
+            return make_policy(name, checkpoint=checkpoint or None, device=device, seed=seed), ""
         return make_policy(name, checkpoint=checkpoint or None, device=device), ""
     except Exception as exc:  # missing, truncated or mismatched checkpoints all land here
         where = f" from checkpoint {checkpoint!r}" if checkpoint else ""
@@ -179,6 +188,8 @@ class TrackerNode(Node):
             "checkpoint": self.declare_parameter("checkpoint", "").value,
             "history_source": self.declare_parameter("history_source", "truth").value,
             "device": self.declare_parameter("device", "cpu").value,
+            "seed": self.declare_parameter("seed", 0).value,
+            "threads": self.declare_parameter("threads", 0).value,
             "sensor_reliability": self.declare_parameter("sensor_reliability", "best_effort").value,
             "grace_s": self.declare_parameter("grace_s", 0.5).value,
             "input_timeout_s": self.declare_parameter("input_timeout_s", 3.0).value,
@@ -196,7 +207,13 @@ class TrackerNode(Node):
             )
             p["history_source"] = "truth"
         self.policy_id = str(p["policy"])
-        policy, error = load_policy(self.policy_id, str(p["checkpoint"]), str(p["device"]))
+        if self.policy_id in LEARNED and int(p["threads"]) > 0:
+            import torch
+
+            torch.set_num_threads(int(p["threads"]))
+        policy, error = load_policy(
+            self.policy_id, str(p["checkpoint"]), str(p["device"]), seed=int(p["seed"])
+        )
         if error:
             log.error(f"{error}. Every decision will be a HOLD (zero delta, visibility 0).")
         else:

@@ -29,6 +29,9 @@ class CosFlyVLAPolicy:
     seed:        seeds the random init and the flow noise; ``reset`` restarts the noise
                  stream, so an episode replays identically.
     think:       greedily generate a <think> block before the meta-query spans.
+    flow_source: "noise" samples the chunk from x0 ~ N(0, I) (the paper's inference);
+                 "mean" integrates from x0 = 0, the deterministic flow mean that RL
+                 (EG-FPO) optimises, so RL-tuned checkpoints are served as they were trained.
     num_threads: if set, ``torch.set_num_threads`` for this process. On a 2-core machine
                  shared with the simulator, 1 thread is much faster than 2: two OpenMP
                  threads competing with other busy processes stall at every barrier
@@ -47,7 +50,11 @@ class CosFlyVLAPolicy:
         max_think_tokens: int = 64,
         flow_steps: int | None = None,
         num_threads: int | None = None,
+        flow_source: str = "noise",
     ) -> None:
+        if flow_source not in ("noise", "mean"):
+            raise ValueError(f"flow_source: expected 'noise' or 'mean', got {flow_source!r}")
+        self.flow_source = flow_source
         if num_threads is not None:
             torch.set_num_threads(num_threads)
         self.device = torch.device(device)
@@ -82,9 +89,14 @@ class CosFlyVLAPolicy:
         becomes a hold here."""
         start = time.perf_counter()
         inputs = process_window(window, self.config.processing, self.config.scales)
+        x0 = None
+        if self.flow_source == "mean":
+            cfg = self.config.action_expert
+            x0 = torch.zeros((1, cfg.horizon, cfg.action_dim), device=self.device)
         out = self.model.sample(
             inputs,
             steps=self.flow_steps,
+            x0=x0,
             generator=self.generator,
             think=self.think,
             max_think_tokens=self.max_think_tokens,
