@@ -139,6 +139,8 @@ def measure(
         executor.shutdown()
         node.destroy_node()
         rclpy.shutdown(context=context)
+    log.close()
+    os.unlink(log.name)  # reached only on success; a failure's message names the kept log
 
     kept = [k for k in sorted(received) if k >= warmup]
     total = np.array([(received[k][0] - sent[k]) * 1e3 for k in kept])

@@ -89,7 +89,8 @@ def launch(tmp_path: Path) -> Iterator[Callable[..., NodeProcess]]:
 @pytest.fixture
 def ros_node(request: pytest.FixtureRequest):
     """An rclpy node in the test process, spun by the test with ``spin_until``."""
-    rclpy = pytest.importorskip("rclpy")
+    import rclpy
+
     context = rclpy.Context()
     rclpy.init(context=context)
     node = rclpy.create_node(f"cosfly_test_{os.getpid()}", context=context)

@@ -24,6 +24,10 @@ def vehicles():
     yield _start
     for emulator in started:
         emulator.stop()
+    # The emulator turns its own exceptions into status texts to stay alive; a test whose
+    # vehicle misbehaved that way has not tested the bridge.
+    faults = [t for e in started for t in e.statustexts if t.startswith("emulator error")]
+    assert not faults, f"the vehicle emulator failed internally: {faults}"
 
 
 @pytest.fixture

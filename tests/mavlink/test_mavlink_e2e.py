@@ -10,9 +10,7 @@ from __future__ import annotations
 import math
 
 import pytest
-
-pytest.importorskip("rclpy")
-
+import rclpy  # noqa: E402,F401  (a missing ROS install must fail, not skip)
 from cosfly_sim.limits import wrap_angle  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import PoseStamped  # noqa: E402

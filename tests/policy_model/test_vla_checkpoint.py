@@ -32,9 +32,12 @@ def test_round_trip_is_exact(saved):
     assert loaded.normaliser == model.normaliser
     # same weights -> the policy built on the checkpoint answers like the original model
     window, _ = synthetic_window(0)
+    original = CosFlyVLAPolicy(config=CosFlyVLAConfig.tiny(), seed=3)
+    original.model = model.eval()  # the in-memory model that was saved
     p1 = CosFlyVLAPolicy(checkpoint=path, seed=3)
     p2 = CosFlyVLAPolicy(checkpoint=path / "model.safetensors", seed=3)
-    r1, r2 = p1.predict(window), p2.predict(window)
+    r0, r1, r2 = original.predict(window), p1.predict(window), p2.predict(window)
+    assert (r0.chunk == r1.chunk).all() and (r0.box == r1.box).all()
     assert (r1.chunk == r2.chunk).all() and (r1.box == r2.box).all()
 
 

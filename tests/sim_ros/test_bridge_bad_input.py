@@ -5,10 +5,7 @@ reset to an unknown episode answers ok=false, and the node stays up throughout."
 from __future__ import annotations
 
 import numpy as np
-import pytest
-
-pytest.importorskip("rclpy")
-
+import rclpy  # noqa: E402,F401  (a missing ROS install must fail, not skip)
 from cosfly_sim.bridge_node import RELIABLE_10, SERVICE_RESET, TOPIC_CMD  # noqa: E402
 from sim_ros_helpers import Collector, wait_for, write_broken_suite  # noqa: E402
 

@@ -5,10 +5,7 @@ status arrives, and the rerun reproduces the first run exactly."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
-
-pytest.importorskip("rclpy")
-
+import rclpy  # noqa: E402,F401  (a missing ROS install must fail, not skip)
 from sim_ros_helpers import SHORT_FRAMES, Collector, wait_for  # noqa: E402
 
 from cosfly_msgs.msg import EpisodeStatus  # noqa: E402

@@ -3,10 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
-
-pytest.importorskip("rclpy")
-
+import rclpy  # noqa: E402,F401  (a missing ROS install must fail, not skip)
 from geometry_msgs.msg import PoseStamped  # noqa: E402
 from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 from sim_ros_helpers import TINY_FRAMES, Collector, wait_for  # noqa: E402

@@ -6,8 +6,7 @@ import math
 
 import numpy as np
 import pytest
-
-pytest.importorskip("rclpy")
+import rclpy  # noqa: E402,F401  (a missing ROS install must fail, not skip)
 
 from cosfly_msgs.msg import EpisodeStatus  # noqa: E402
 from cosfly_sim import bridge_core  # noqa: E402

@@ -8,9 +8,7 @@ import math
 
 import numpy as np
 import pytest
-
-pytest.importorskip("rclpy")
-
+import rclpy  # noqa: E402,F401  (a missing ROS install must fail, not skip)
 from geometry_msgs.msg import PoseStamped  # noqa: E402
 from nav_msgs.msg import Path as PathMsg  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402

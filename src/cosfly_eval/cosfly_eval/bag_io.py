@@ -47,6 +47,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cosfly_sim.conventions import stamp_to_ns
 from rosbags.interfaces import MessageDefinition, MessageDefinitionFormat, Qos
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
@@ -104,7 +105,7 @@ def contract_typestore() -> Typestore:
 def stamp_ns(msg: Any) -> int:
     """``msg.header.stamp`` (or ``msg`` itself if it is a Time) in nanoseconds."""
     stamp = msg.header.stamp if hasattr(msg, "header") else msg
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    return stamp_to_ns(stamp.sec, stamp.nanosec)
 
 
 def _msgtype_of(ros_msg: Any) -> str:

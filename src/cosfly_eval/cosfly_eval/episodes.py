@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from cosfly_sim.conventions import quaternion_to_yaw, stamp_to_ns
 from cosfly_sim.limits import FRAME_DT, FRAMES_PER_STEP, STEP_DT
 
 from cosfly_eval.metrics import EpisodeSeries
@@ -57,11 +58,11 @@ START_MATCH_M = 1.0  # an expert path starting this close to the UAV's first pos
 
 
 def _stamp_ns(stamp: Any) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    return stamp_to_ns(stamp.sec, stamp.nanosec)
 
 
 def _yaw(q: Any) -> float:
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+    return quaternion_to_yaw(q.x, q.y, q.z, q.w)
 
 
 def _pose4(pose: Any) -> np.ndarray:

@@ -16,6 +16,7 @@ Parameters:
 from __future__ import annotations
 
 import json
+import sys
 import time
 
 import rclpy
@@ -121,13 +122,18 @@ class EvaluatorNode(Node):
 
 def main(args=None) -> None:
     rclpy.init(args=args)
-    node = EvaluatorNode()
+    node = None
     try:
+        node = EvaluatorNode()
         rclpy.spin(node)
     except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
         pass
+    except (ValueError, OSError) as exc:  # a bad parameter or an unwritable report path
+        print(f"evaluator: error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from exc
     finally:
-        node.destroy_node()
+        if node is not None:
+            node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
 

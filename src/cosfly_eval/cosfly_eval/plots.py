@@ -43,21 +43,11 @@ def _layout(family: str, seed: int):
 
 
 def _draw_map(ax, episode: Episode, view: tuple[float, float, float, float]) -> bool:
-    """Draw the episode's map under the trajectories: cosfly_sim's top-down renderer if it
-    provides ``draw_map(ax, family, seed)``, else the footprints of the map layout
-    (regenerated from family and seed). False (plain axis) if neither works."""
+    """Draw the footprints of the episode's map (regenerated from family and seed) under
+    the trajectories. False (plain axis) if the map cannot be regenerated."""
     last = episode.last
     if not last.map_family:
         return False
-    try:
-        from cosfly_sim import topdown
-
-        topdown.draw_map(ax, last.map_family, last.map_seed)
-        return True
-    except (ImportError, AttributeError):
-        pass
-    except Exception as err:  # a renderer fault: fall back to the footprints
-        log.warning("top-down render of %s failed: %s", episode.episode_id, err)
     try:
         from cosfly_sim.world.scene import prop_boxes
 

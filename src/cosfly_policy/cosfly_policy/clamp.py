@@ -18,11 +18,10 @@ extrapolating from garbage is worse than stopping.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
-from cosfly_sim.limits import ACTION_HORIZON, STEP_DT, UAV_LIMITS, UavLimits
+from cosfly_sim.limits import ACTION_HORIZON, STEP_DT, UAV_LIMITS, UavLimits, wrap_angle
 
 _EPS = 1e-9
 
@@ -41,11 +40,6 @@ def _limit_norm(v: np.ndarray, max_norm: float) -> np.ndarray:
     """Scale a 2-vector down to ``max_norm`` if it is longer (keeps its direction)."""
     n = float(np.hypot(v[0], v[1]))
     return v * (max_norm / n) if n > max_norm else v
-
-
-def wrap_angles(a: np.ndarray) -> np.ndarray:
-    """Wrap angles (rad) element-wise to [-pi, pi)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def clamp_chunk(
@@ -93,7 +87,7 @@ def clamp_chunk(
         want_z = float(np.clip(dz, -max_z, max_z))
         step_z = prev_z + float(np.clip(want_z - prev_z, -max_dv_z, max_dv_z))
 
-        step_yaw = float(np.clip(wrap_angles(np.array(dyaw)), -max_yaw, max_yaw))
+        step_yaw = float(np.clip(wrap_angle(dyaw), -max_yaw, max_yaw))
 
         out[k] = (step_xy[0], step_xy[1], step_z, step_yaw)
         prev_xy, prev_z = step_xy, step_z

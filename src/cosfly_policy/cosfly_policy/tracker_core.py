@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from cosfly_sim.conventions import quaternion_to_yaw as yaw_from_quaternion
 from cosfly_sim.limits import (
     ACTION_HORIZON,
     BOX_GRID,
@@ -139,19 +140,6 @@ class _Slot:
             if s is not None:
                 return s
         return None
-
-
-def stamp_to_ns(sec: int, nanosec: int) -> int:
-    return int(sec) * NS + int(nanosec)
-
-
-def ns_to_stamp(ns: int) -> tuple[int, int]:
-    return ns // NS, ns % NS
-
-
-def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
-    """Yaw (rad, CCW from +x, REP-103) of a unit quaternion."""
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def grid_box_to_pixels(

@@ -98,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     import signal
 
+    if _IMPORT_ERROR is not None:  # say what is missing instead of failing obscurely later
+        raise _IMPORT_ERROR
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.signals import SignalHandlerOptions
@@ -129,6 +131,7 @@ def main(argv: list[str] | None = None) -> int:
 try:
     import numpy as np
     from builtin_interfaces.msg import Time
+    from cosfly_sim.conventions import ns_to_stamp, stamp_to_ns
     from cosfly_sim.limits import IMAGE_HEIGHT, IMAGE_WIDTH
     from geometry_msgs.msg import Point, PoseStamped
     from rclpy.clock import Clock, ClockType
@@ -146,11 +149,12 @@ try:
         TrackerConfig,
         TrackerCore,
         grid_box_to_pixels,
-        ns_to_stamp,
-        stamp_to_ns,
     )
-except ImportError:  # pragma: no cover - only without a ROS environment
+
+    _IMPORT_ERROR: ImportError | None = None
+except ImportError as exc:  # pragma: no cover - only without a ROS environment
     Node = object
+    _IMPORT_ERROR = exc
 
 PREDICTED_COLOR = (0.1, 0.9, 0.2, 1.0)
 TRUTH_COLOR = (0.95, 0.1, 0.1, 1.0)

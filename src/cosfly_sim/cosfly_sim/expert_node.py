@@ -40,7 +40,12 @@ from cosfly_sim.expert_policy import ExpertPolicy
 from cosfly_sim.limits import IMAGE_HEIGHT, IMAGE_WIDTH
 
 TOPIC_TRACKER_OUTPUT = "/cosfly/tracker/output"
-_STATE_NAMES = {0: "RUNNING", 1: "DONE", 2: "COLLISION", 3: "ABORTED"}
+_STATE_NAMES = {
+    EpisodeStatus.RUNNING: "RUNNING",
+    EpisodeStatus.DONE: "DONE",
+    EpisodeStatus.COLLISION: "COLLISION",
+    EpisodeStatus.ABORTED: "ABORTED",
+}
 
 
 class ExpertNode(Node):
@@ -78,20 +83,20 @@ class ExpertNode(Node):
         # No de-duplication by content: a rerun of the same episode repeats its chunks
         # exactly, and the bridge itself ignores (and counts) a second answer to a step.
         seconds = rc.stamp_ns(msg.header.stamp) * 1e-9
-        window = Window(
-            frames=np.zeros((0, IMAGE_HEIGHT, IMAGE_WIDTH, 3), np.uint8),  # the expert is blind
-            prompt=self.prompt,
-            poses=np.zeros((0, 4)),
-            boxes=np.zeros((0, 4), np.float32),
-            visible=np.zeros(0, bool),
-            step=int(msg.step),
-            stamp=seconds,
-            privileged=rc.privileged_from_expert_chunk(msg),
-        )
-        try:
+        try:  # a malformed chunk message (e.g. horizon vs length) must not stop the node
+            window = Window(
+                frames=np.zeros((0, IMAGE_HEIGHT, IMAGE_WIDTH, 3), np.uint8),  # blind expert
+                prompt=self.prompt,
+                poses=np.zeros((0, 4)),
+                boxes=np.zeros((0, 4), np.float32),
+                visible=np.zeros(0, bool),
+                step=int(msg.step),
+                stamp=seconds,
+                privileged=rc.privileged_from_expert_chunk(msg),
+            )
             prediction = self.policy.predict(window)
-        except ValueError as exc:
-            self.get_logger().error(f"step {msg.step}: {exc}; not answering")
+        except Exception as exc:  # noqa: BLE001 - logged, the bridge holds this step
+            self.get_logger().error(f"step {msg.step}: {type(exc).__name__}: {exc}; not answering")
             return
         if not prediction.is_finite():
             self.get_logger().error(f"step {msg.step}: non-finite expert chunk; not answering")

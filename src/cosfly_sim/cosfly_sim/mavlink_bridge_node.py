@@ -14,7 +14,6 @@ origin_x/y/z (map position of the autopilot's local origin), frame_id.
 from __future__ import annotations
 
 import logging
-import math
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -23,6 +22,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from cosfly_msgs.msg import WaypointDelta
+from cosfly_sim.conventions import yaw_to_quaternion
 from cosfly_sim.mavlink.bridge import (
     FAULT,
     HOLD,
@@ -102,7 +102,11 @@ class MavlinkBridgeNode(Node):
                 f"waypoint delta in frame {msg.header.frame_id!r}, expected {self.frame_id!r}: refused"
             )
             return
-        decision = self.core.submit_delta(msg.dx, msg.dy, msg.dz, msg.dyaw)
+        try:
+            decision = self.core.submit_delta(msg.dx, msg.dy, msg.dz, msg.dyaw)
+        except Exception as exc:  # noqa: BLE001 - never let one command end the node
+            self.get_logger().error(f"waypoint delta refused: {type(exc).__name__}: {exc}")
+            return
         if not decision.accepted:
             self.get_logger().warning(
                 f"waypoint delta refused: {decision.reason}", throttle_duration_sec=1.0
@@ -115,8 +119,8 @@ class MavlinkBridgeNode(Node):
         msg.header.stamp = self.get_clock().now().to_msg()
         msg.header.frame_id = self.frame_id
         msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = pose.x, pose.y, pose.z
-        msg.pose.orientation.z = math.sin(pose.yaw / 2.0)
-        msg.pose.orientation.w = math.cos(pose.yaw / 2.0)
+        q = msg.pose.orientation
+        q.x, q.y, q.z, q.w = yaw_to_quaternion(pose.yaw)
         self.pose_pub.publish(msg)
 
     def _publish_status(self, status: BridgeStatus) -> None:

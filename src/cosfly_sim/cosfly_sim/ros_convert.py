@@ -18,6 +18,7 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
 from cosfly_msgs.msg import EpisodeStatus, TargetTruth, TrackerOutput, WaypointDelta
+from cosfly_sim.conventions import quaternion_to_yaw, stamp_to_ns, yaw_to_quaternion  # noqa: F401
 
 MAP_FRAME = "map"
 CAMERA_FRAME = "uav/camera_optical"
@@ -33,7 +34,7 @@ def stamp_msg(seconds: float) -> Time:
 
 
 def stamp_ns(stamp: Time) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    return stamp_to_ns(stamp.sec, stamp.nanosec)
 
 
 def header(seconds: float, frame_id: str = MAP_FRAME) -> Header:
@@ -45,16 +46,6 @@ def clock_msg(seconds: float) -> Clock:
 
 
 # ----------------------------------------------------------------------------- poses
-
-
-def yaw_to_quaternion(yaw: float) -> tuple[float, float, float, float]:
-    """Rotation about +z by ``yaw`` rad -> (x, y, z, w)."""
-    return 0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)
-
-
-def quaternion_to_yaw(x: float, y: float, z: float, w: float) -> float:
-    """Yaw (rad, in [-pi, pi]) of a quaternion; roll and pitch are ignored."""
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def pose_msg(pose4: np.ndarray) -> Pose:

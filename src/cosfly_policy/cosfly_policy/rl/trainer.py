@@ -122,7 +122,7 @@ class EGFPOTrainer:
         }
         self.iteration += 1
         with open(self.out / "log.jsonl", "a") as fh:
-            fh.write(json.dumps(row) + "\n")
+            fh.write(_json_line(row) + "\n")
         if self.cfg.checkpoint_every and self.iteration % self.cfg.checkpoint_every == 0:
             self.save()
         return row
@@ -264,6 +264,12 @@ class EGFPOTrainer:
 
 def _mean(values: list[float]) -> float:
     return float(np.mean(values)) if values else float("nan")
+
+
+def _json_line(row: dict) -> str:
+    """One JSONL line; NaN (an empty mean) becomes null, since bare NaN is not JSON."""
+    clean = {k: None if isinstance(v, float) and not np.isfinite(v) else v for k, v in row.items()}
+    return json.dumps(clean, allow_nan=False)
 
 
 def read_log(path: str | Path) -> list[dict]:
