@@ -23,7 +23,6 @@ tokenizer hash, metadata); loading a checkpoint of another config names the diff
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,17 +31,22 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from cosfly_sim.limits import BOX_GRID
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 from torch import nn
 
 from cosfly_policy.interface import Prediction, Window
 from cosfly_policy.models.cosfly_vla.backbone import BackboneInputs, build_backbone
-from cosfly_policy.models.cosfly_vla.checkpoint import CheckpointError, _tokenizer_hash
+from cosfly_policy.models.cosfly_vla.checkpoint import (
+    CheckpointError,
+    _tokenizer_hash,
+    check_config,
+    check_tokenizer,
+    read_checkpoint_doc,
+    read_weights,
+    write_checkpoint_dir,
+)
 from cosfly_policy.models.cosfly_vla.configuration import (
     META_QUERY_KINDS,
     CosFlyVLAConfig,
-    config_differences,
 )
 from cosfly_policy.models.cosfly_vla.connector import Connector
 from cosfly_policy.models.cosfly_vla.heads import BoxHead, VisibilityHead
@@ -58,9 +62,6 @@ from cosfly_policy.models.cosfly_vla.processing import ModelInputs, Targets, pro
 from cosfly_policy.policies.action_tokenizer import ActionTokenizer
 
 FORMAT = "cosfly-openvla-style"
-FORMAT_VERSION = 1
-WEIGHTS_FILE = "model.safetensors"
-CONFIG_FILE = "config.json"
 
 
 @dataclass
@@ -246,25 +247,17 @@ def _reloadable_keys(model: nn.Module) -> set[str]:
 def save_openvla_checkpoint(
     model: OpenVLAStyle, path: str | Path, metadata: dict[str, Any] | None = None
 ) -> Path:
-    path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
     skip = _reloadable_keys(model)
-    state = {
-        k: v.detach().cpu().contiguous() for k, v in model.state_dict().items() if k not in skip
-    }
-    save_file(state, str(path / WEIGHTS_FILE), metadata={"format": FORMAT})
-    doc = {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "config": model.config.to_dict(),
-        "normaliser": model.normaliser.to_dict(),
-        "tokenizer": _tokenizer_hash(model.config.vla),
-        "metadata": metadata or {},
-    }
-    tmp = path / (CONFIG_FILE + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=2, sort_keys=True))
-    tmp.replace(path / CONFIG_FILE)
-    return path
+    state = {k: v for k, v in model.state_dict().items() if k not in skip}
+    return write_checkpoint_dir(
+        path,
+        state,
+        model.config.to_dict(),
+        model.normaliser.to_dict(),
+        _tokenizer_hash(model.config.vla),
+        metadata,
+        fmt=FORMAT,
+    )
 
 
 def load_openvla_checkpoint(
@@ -274,47 +267,15 @@ def load_openvla_checkpoint(
 ) -> OpenVLAStyle:
     """Build the stored config's model and load its weights; raise CheckpointError naming
     what is wrong (missing/corrupt files, format, differing config fields, weights)."""
-    path = Path(path)
-    for name in (WEIGHTS_FILE, CONFIG_FILE):
-        if not (path / name).is_file():
-            raise CheckpointError(f"checkpoint {path}: missing {name}")
-    try:
-        doc = json.loads((path / CONFIG_FILE).read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CheckpointError(f"{path / CONFIG_FILE}: truncated or corrupt JSON ({exc})") from exc
-    if doc.get("format") != FORMAT or doc.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(
-            f"{path}: not a {FORMAT} v{FORMAT_VERSION} checkpoint "
-            f"(format {doc.get('format')!r} v{doc.get('format_version')!r})"
-        )
+    path, doc = read_checkpoint_doc(path, fmt=FORMAT)
     try:
         config = OpenVLAStyleConfig.from_dict(doc["config"])
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{path}: bad config ({exc})") from exc
-    if expected is not None:
-        diffs = config_differences(config.to_dict(), expected.to_dict())
-        if diffs:
-            raise CheckpointError(
-                f"{path}: checkpoint config differs from the expected one in {len(diffs)} "
-                "field(s) (checkpoint vs expected): " + "; ".join(diffs)
-            )
-    if doc.get("tokenizer") != _tokenizer_hash(config.vla):
-        raise CheckpointError(f"{path}: tokenizer vocabulary {doc.get('tokenizer')!r} differs")
-    try:
-        state = load_file(str(path / WEIGHTS_FILE))
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise CheckpointError(f"{path / WEIGHTS_FILE}: truncated or corrupt ({exc})") from exc
+    check_config(path, config.to_dict(), expected.to_dict() if expected is not None else None)
+    check_tokenizer(path, doc, _tokenizer_hash(config.vla))
     model = OpenVLAStyle(config)
-    own = {k: v for k, v in model.state_dict().items() if k not in _reloadable_keys(model)}
-    missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
-    if missing or unexpected:
-        raise CheckpointError(
-            f"{path}: weights do not match the config: missing {missing[:5]}, "
-            f"unexpected {unexpected[:5]}"
-        )
-    bad = [f"{k}: {tuple(state[k].shape)} vs {tuple(v.shape)}" for k, v in own.items()
-           if state[k].shape != v.shape]  # fmt: skip
-    if bad:
-        raise CheckpointError(f"{path}: weight shapes differ: " + "; ".join(bad[:5]))
-    model.load_state_dict(state, strict=False)
+    skip = _reloadable_keys(model)
+    own = {k: v for k, v in model.state_dict().items() if k not in skip}
+    model.load_state_dict(read_weights(path, own), strict=False)
     return model.to(device)

@@ -40,22 +40,33 @@ def _tokenizer_hash(config: CosFlyVLAConfig) -> str | None:
     return VOCAB_HASH
 
 
-def save_checkpoint(model: CosFlyVLA, path: str | Path, metadata: dict[str, Any] | None = None):
-    """Write ``path/model.safetensors`` and ``path/config.json``; returns the directory."""
+# ------------------------------------------------- the directory format, for every model
+
+
+def write_checkpoint_dir(
+    path: str | Path,
+    state: dict[str, torch.Tensor],
+    config: dict[str, Any],
+    normaliser: dict[str, Any],
+    tokenizer: str | None,
+    metadata: dict[str, Any] | None = None,
+    fmt: str = FORMAT,
+) -> Path:
+    """Write ``path/model.safetensors`` and ``path/config.json`` of format ``fmt``."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    state = {k: v.detach().cpu().contiguous() for k, v in state.items()}
     save_file(
         state,
         str(path / WEIGHTS_FILE),
-        metadata={"format": FORMAT, "format_version": str(FORMAT_VERSION)},
+        metadata={"format": fmt, "format_version": str(FORMAT_VERSION)},
     )
     doc = {
-        "format": FORMAT,
+        "format": fmt,
         "format_version": FORMAT_VERSION,
-        "config": model.config.to_dict(),
-        "normaliser": model.normaliser.to_dict(),
-        "tokenizer": _tokenizer_hash(model.config),
+        "config": config,
+        "normaliser": normaliser,
+        "tokenizer": tokenizer,
         "metadata": metadata or {},
     }
     tmp = path / (CONFIG_FILE + ".tmp")
@@ -76,20 +87,82 @@ def _directory(path: str | Path) -> Path:
     return path
 
 
-def read_checkpoint_config(path: str | Path) -> tuple[CosFlyVLAConfig, dict[str, Any]]:
-    """The stored config and the whole config.json document."""
+def read_checkpoint_doc(path: str | Path, fmt: str = FORMAT) -> tuple[Path, dict[str, Any]]:
+    """The checkpoint directory and its parsed config.json, format and version checked."""
     path = _directory(path)
     try:
         doc = json.loads((path / CONFIG_FILE).read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CheckpointError(f"{path / CONFIG_FILE}: truncated or corrupt JSON ({exc})") from exc
-    if doc.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not a {FORMAT} checkpoint (format {doc.get('format')!r})")
+    if doc.get("format") != fmt:
+        raise CheckpointError(f"{path}: not a {fmt} checkpoint (format {doc.get('format')!r})")
     if doc.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(
             f"{path}: format version {doc.get('format_version')!r}, this code reads "
             f"{FORMAT_VERSION}"
         )
+    return path, doc
+
+
+def check_config(path: Path, stored: dict[str, Any], expected: dict[str, Any] | None) -> None:
+    """Fail naming every field where the stored config differs from the expected one."""
+    if expected is None:
+        return
+    diffs = config_differences(stored, expected)
+    if diffs:
+        raise CheckpointError(
+            f"{path}: checkpoint config differs from the expected one in "
+            f"{len(diffs)} field(s) (checkpoint vs expected): " + "; ".join(diffs)
+        )
+
+
+def check_tokenizer(path: Path, doc: dict[str, Any], current: str | None) -> None:
+    if doc.get("tokenizer") != current:
+        raise CheckpointError(
+            f"{path}: tokenizer vocabulary {doc.get('tokenizer')!r} differs from this "
+            f"code's {current!r}"
+        )
+
+
+def read_weights(path: Path, own: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The stored weights, checked to have exactly the names and shapes of ``own``."""
+    try:
+        state = load_file(str(path / WEIGHTS_FILE))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(
+            f"{path / WEIGHTS_FILE}: truncated or corrupt safetensors file ({exc})"
+        ) from exc
+    missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
+    if missing or unexpected:
+        raise CheckpointError(
+            f"{path}: weights do not match the config: missing {missing[:5]}, "
+            f"unexpected {unexpected[:5]}"
+        )
+    bad = [f"{k}: {tuple(state[k].shape)} vs {tuple(v.shape)}" for k, v in own.items()
+           if state[k].shape != v.shape]  # fmt: skip
+    if bad:
+        raise CheckpointError(f"{path}: weight shapes differ: " + "; ".join(bad[:5]))
+    return state
+
+
+# ------------------------------------------------------------------------ CosFly-VLA
+
+
+def save_checkpoint(model: CosFlyVLA, path: str | Path, metadata: dict[str, Any] | None = None):
+    """Write ``path/model.safetensors`` and ``path/config.json``; returns the directory."""
+    return write_checkpoint_dir(
+        path,
+        model.state_dict(),
+        model.config.to_dict(),
+        model.normaliser.to_dict(),
+        _tokenizer_hash(model.config),
+        metadata,
+    )
+
+
+def read_checkpoint_config(path: str | Path) -> tuple[CosFlyVLAConfig, dict[str, Any]]:
+    """The stored config and the whole config.json document."""
+    path, doc = read_checkpoint_doc(path)
     try:
         config = CosFlyVLAConfig.from_dict(doc["config"])
     except (KeyError, TypeError, ValueError) as exc:
@@ -107,36 +180,9 @@ def load_checkpoint(
     ``expected``: the config the caller means to run; any differing field fails loudly."""
     path = _directory(path)
     config, doc = read_checkpoint_config(path)
-    if expected is not None:
-        diffs = config_differences(config.to_dict(), expected.to_dict())
-        if diffs:
-            raise CheckpointError(
-                f"{path}: checkpoint config differs from the expected one in "
-                f"{len(diffs)} field(s) (checkpoint vs expected): " + "; ".join(diffs)
-            )
-    if doc.get("tokenizer") != _tokenizer_hash(config):
-        raise CheckpointError(
-            f"{path}: tokenizer vocabulary {doc.get('tokenizer')!r} differs from this "
-            f"code's {_tokenizer_hash(config)!r}"
-        )
-    try:
-        state = load_file(str(path / WEIGHTS_FILE))
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise CheckpointError(
-            f"{path / WEIGHTS_FILE}: truncated or corrupt safetensors file ({exc})"
-        ) from exc
+    check_config(path, config.to_dict(), expected.to_dict() if expected is not None else None)
+    check_tokenizer(path, doc, _tokenizer_hash(config))
     model = CosFlyVLA(config)
-    own = model.state_dict()
-    missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
-    if missing or unexpected:
-        raise CheckpointError(
-            f"{path}: weights do not match the config: missing {missing[:5]}, "
-            f"unexpected {unexpected[:5]}"
-        )
-    bad = [f"{k}: {tuple(state[k].shape)} vs {tuple(v.shape)}" for k, v in own.items()
-           if state[k].shape != v.shape]  # fmt: skip
-    if bad:
-        raise CheckpointError(f"{path}: weight shapes differ: " + "; ".join(bad[:5]))
-    model.load_state_dict(state)
+    model.load_state_dict(read_weights(path, model.state_dict()))
     model.normaliser = ActionNormaliser.from_dict(doc["normaliser"])
     return model.to(device)
