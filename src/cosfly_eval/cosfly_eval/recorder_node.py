@@ -30,6 +30,7 @@ import sys
 import time
 
 import rclpy
+from cosfly_sim.ros_logging import route_to_ros
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -52,24 +53,6 @@ def message_class(msgtype: str):
     """'pkg/msg/Name' -> the generated Python class."""
     package, kind, name = msgtype.split("/")
     return getattr(importlib.import_module(f"{package}.{kind}"), name)
-
-
-class _RosLogHandler(logging.Handler):
-    """Forward the core's ``logging`` records to the node's ROS logger."""
-
-    def __init__(self, node: Node):
-        super().__init__()
-        self.logger = node.get_logger()
-
-    def emit(self, record: logging.LogRecord) -> None:
-        level = record.levelno
-        text = record.getMessage()
-        if level >= logging.ERROR:
-            self.logger.error(text)
-        elif level >= logging.WARNING:
-            self.logger.warning(text)
-        else:
-            self.logger.info(text)
 
 
 class RecorderNode(Node):
@@ -113,8 +96,7 @@ class RecorderNode(Node):
                     RecorderConfig(**{key: value}).validate()
                 except ValueError:
                     setattr(config, key, getattr(defaults, key))
-        logging.getLogger("cosfly_eval.recorder").addHandler(_RosLogHandler(self))
-        logging.getLogger("cosfly_eval.recorder").setLevel(logging.INFO)
+        route_to_ros(self, "cosfly_eval.recorder")
         self.topics: tuple[TopicSpec, ...] = DEFAULT_TOPICS + (
             (CLOCK_TOPIC,) if record_clock else ()
         )

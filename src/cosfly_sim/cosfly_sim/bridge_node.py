@@ -20,7 +20,6 @@ start_delay_s, expert_chunk, exit_when_done, clock_hz.
 from __future__ import annotations
 
 import functools
-import logging
 import signal
 import sys
 import time
@@ -58,6 +57,7 @@ from cosfly_sim.bridge_core import (
     Verdict,
 )
 from cosfly_sim.limits import FRAME_DT
+from cosfly_sim.ros_logging import route_to_ros
 
 TOPIC_IMAGE = "/cosfly/camera/image_raw"
 TOPIC_CAMERA_INFO = "/cosfly/camera/camera_info"
@@ -127,23 +127,6 @@ def _declare_config(node: Node) -> BridgeConfig:
     return config
 
 
-class _LogBridge(logging.Handler):
-    """Forward the core's python logging to the node's ROS logger."""
-
-    def __init__(self, node: Node):
-        super().__init__()
-        self._logger = node.get_logger()
-
-    def emit(self, record: logging.LogRecord) -> None:
-        msg = self.format(record)
-        if record.levelno >= logging.ERROR:
-            self._logger.error(msg)
-        elif record.levelno >= logging.WARNING:
-            self._logger.warning(msg)
-        else:
-            self._logger.info(msg)
-
-
 def _guarded(callback):
     """Log an exception in a callback instead of letting it take the node down."""
 
@@ -175,10 +158,7 @@ class BridgeNode(Node):
         self.exit_when_done = _declare(self, "exit_when_done", False)
         self.clock_period = 1.0 / max(_declare(self, "clock_hz", 50.0), 1.0)
 
-        core_log = logging.getLogger("cosfly_sim.bridge")
-        core_log.handlers[:] = [_LogBridge(self)]
-        core_log.setLevel(logging.INFO)
-        core_log.propagate = False
+        route_to_ros(self, "cosfly_sim.bridge")
 
         self.get_logger().info("building the simulator...")
         self.core = BridgeCore(

@@ -13,8 +13,6 @@ origin_x/y/z (map position of the autopilot's local origin), frame_id.
 
 from __future__ import annotations
 
-import logging
-
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
@@ -33,27 +31,9 @@ from cosfly_sim.mavlink.bridge import (
     MavlinkBridge,
 )
 from cosfly_sim.mavlink.pose import VehiclePose
+from cosfly_sim.ros_logging import route_to_ros
 
 DIAGNOSTIC_NAME = "cosfly/mavlink_bridge"
-
-
-class _RosLogHandler(logging.Handler):
-    """Route the core's Python logging into the node's ROS logger."""
-
-    def __init__(self, node: Node):
-        super().__init__()
-        self.ros_logger = node.get_logger()
-
-    def emit(self, record: logging.LogRecord) -> None:
-        text = self.format(record)
-        if record.levelno >= logging.ERROR:
-            self.ros_logger.error(text)
-        elif record.levelno >= logging.WARNING:
-            self.ros_logger.warning(text)
-        elif record.levelno >= logging.INFO:
-            self.ros_logger.info(text)
-        else:
-            self.ros_logger.debug(text)
 
 
 class MavlinkBridgeNode(Node):
@@ -81,10 +61,7 @@ class MavlinkBridgeNode(Node):
             ),
         )
         self.frame_id = p("frame_id", "map").value
-        core_log = logging.getLogger("cosfly.mavlink")
-        core_log.setLevel(logging.INFO)
-        core_log.addHandler(_RosLogHandler(self))
-        core_log.propagate = False
+        route_to_ros(self, "cosfly.mavlink")
 
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.pose_pub = self.create_publisher(PoseStamped, "/cosfly/uav/pose", reliable)
