@@ -71,7 +71,10 @@ def main() -> int:
         if done >= len(episode_ids) - 1 and done >= 2:
             label = "last"  # keeps updating until the final episode ends
         if label:
-            samples[label] = {name: tree_rss_mb(p) for name, p in processes.items()}
+            # A node that already exited (the bridge ends with its last episode) keeps its
+            # previous sample rather than reading as a zero-size zombie.
+            alive = {name: tree_rss_mb(p) for name, p in processes.items() if p.poll() is None}
+            samples[label] = {**samples[label], **alive}
 
     with tqdm(total=len(episode_ids), unit="episode", desc="soak") as bar:
         benchmark.fly(run, args, bar, on_tick=on_tick)
