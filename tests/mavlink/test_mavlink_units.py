@@ -84,12 +84,15 @@ def test_mode_codecs():
     assert is_control_mode("ardupilot", 4) and mode_name("ardupilot", 5) == "LOITER"
 
 
+SILENCE_S = 0.5
+
+
 class _Autopilot:
     """Answers COMMAND_LONGs on a thread, the way a test script tells it to."""
 
-    def __init__(self, answers, timeout_s: float = 0.2):
+    def __init__(self, answers, timeout_s: float = 0.5):
         self.answers = list(answers)  # per attempt: None (no ACK), a result, or a list of
-        self.sent = []  # results where None is 0.25 s of silence
+        self.sent = []  # results where None is SILENCE_S of silence
         self.client = CommandClient(self._send, timeout_s=timeout_s, retries=2)
 
     def _send(self, msg):
@@ -100,7 +103,7 @@ class _Autopilot:
         def reply():
             for result in results:
                 if result is None:  # silence for a while
-                    time.sleep(0.25)
+                    time.sleep(SILENCE_S)
                     continue
                 time.sleep(0.03)
                 self.client.handle_ack(mavlink.MAVLink_command_ack_message(msg.command, result))
@@ -123,9 +126,10 @@ def test_commands_retry_on_silence_and_stop_on_refusal():
 
 
 def test_in_progress_extends_the_wait():
-    # IN_PROGRESS at ~0.28 s, the final ACK at ~0.56 s: past the 0.4 s timeout, in time only
-    # because IN_PROGRESS restarted the wait (else the command would have been resent).
+    # IN_PROGRESS at ~0.53 s, the final ACK at ~1.06 s: past the 1.0 s timeout, in time only
+    # because IN_PROGRESS restarted the wait (else the command would have been resent). The
+    # margins are ~0.47 s either way, so a loaded machine's thread delays do not decide it.
     answers = [None, mavlink.MAV_RESULT_IN_PROGRESS, None, mavlink.MAV_RESULT_ACCEPTED]
-    slow = _Autopilot([answers], timeout_s=0.4)
+    slow = _Autopilot([answers], timeout_s=1.0)
     result = slow.client.run((1, 1), mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, 10.0))
     assert result.accepted and result.attempts == 1
