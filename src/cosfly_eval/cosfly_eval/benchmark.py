@@ -203,6 +203,7 @@ class StatusWatcher:
 
     def __init__(self, domain: str):
         import rclpy
+        from cosfly_sim.topics import TOPIC_STATUS
         from rclpy.qos import QoSProfile, ReliabilityPolicy
 
         from cosfly_msgs.msg import EpisodeStatus
@@ -215,7 +216,7 @@ class StatusWatcher:
         self.current = ""
         self.node.create_subscription(
             EpisodeStatus,
-            "/cosfly/episode/status",
+            TOPIC_STATUS,
             self._on_status,
             QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE),
         )

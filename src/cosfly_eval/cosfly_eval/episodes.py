@@ -33,15 +33,17 @@ from typing import Any
 import numpy as np
 from cosfly_sim.conventions import quaternion_to_yaw, stamp_to_ns
 from cosfly_sim.limits import FRAME_DT, FRAMES_PER_STEP, STEP_DT
+from cosfly_sim.topics import (  # noqa: F401  (the evaluator's topics, re-exported)
+    TOPIC_IMAGE,
+    TOPIC_OUTPUT,
+    TOPIC_PATH,
+    TOPIC_POSE,
+    TOPIC_STATUS,
+    TOPIC_TRUTH,
+)
 
 from cosfly_eval.metrics import EpisodeSeries
 
-TOPIC_STATUS = "/cosfly/episode/status"
-TOPIC_TRUTH = "/cosfly/target/truth"
-TOPIC_POSE = "/cosfly/uav/pose"
-TOPIC_PATH = "/cosfly/expert/path"
-TOPIC_OUTPUT = "/cosfly/tracker/output"
-TOPIC_IMAGE = "/cosfly/camera/image_raw"
 EVAL_TOPICS = (TOPIC_STATUS, TOPIC_TRUTH, TOPIC_POSE, TOPIC_PATH, TOPIC_OUTPUT)
 
 RUNNING, DONE, COLLISION, ABORTED = 0, 1, 2, 3

@@ -45,12 +45,13 @@ from pathlib import Path
 import numpy as np
 
 from cosfly_eval.bag_io import STORAGES, BagWriter, contract_typestore
+from cosfly_sim import topics
 
 log = logging.getLogger("cosfly_eval.recorder")
 
-IMAGE_TOPIC = "/cosfly/camera/image_raw"
+IMAGE_TOPIC = topics.TOPIC_IMAGE
 JPEG_TOPIC = IMAGE_TOPIC + "/compressed"
-STATUS_TOPIC = "/cosfly/episode/status"
+STATUS_TOPIC = topics.TOPIC_STATUS
 END_STATES = {1, 2, 3}  # EpisodeStatus DONE, COLLISION, ABORTED
 
 
@@ -63,19 +64,19 @@ class TopicSpec:
 
 DEFAULT_TOPICS: tuple[TopicSpec, ...] = (
     TopicSpec(IMAGE_TOPIC, "sensor_msgs/msg/Image", "sensor"),
-    TopicSpec("/cosfly/camera/camera_info", "sensor_msgs/msg/CameraInfo", "sensor"),
-    TopicSpec("/cosfly/uav/pose", "geometry_msgs/msg/PoseStamped", "sensor"),
-    TopicSpec("/cosfly/target/truth", "cosfly_msgs/msg/TargetTruth", "sensor"),
-    TopicSpec("/cosfly/task/prompt", "std_msgs/msg/String", "latched"),
-    TopicSpec("/cosfly/tracker/output", "cosfly_msgs/msg/TrackerOutput", "reliable"),
-    TopicSpec("/cosfly/cmd/waypoint", "cosfly_msgs/msg/WaypointDelta", "reliable"),
+    TopicSpec(topics.TOPIC_CAMERA_INFO, "sensor_msgs/msg/CameraInfo", "sensor"),
+    TopicSpec(topics.TOPIC_POSE, "geometry_msgs/msg/PoseStamped", "sensor"),
+    TopicSpec(topics.TOPIC_TRUTH, "cosfly_msgs/msg/TargetTruth", "sensor"),
+    TopicSpec(topics.TOPIC_PROMPT, "std_msgs/msg/String", "latched"),
+    TopicSpec(topics.TOPIC_OUTPUT, "cosfly_msgs/msg/TrackerOutput", "reliable"),
+    TopicSpec(topics.TOPIC_CMD, "cosfly_msgs/msg/WaypointDelta", "reliable"),
     TopicSpec(STATUS_TOPIC, "cosfly_msgs/msg/EpisodeStatus", "reliable"),
-    TopicSpec("/cosfly/expert/path", "nav_msgs/msg/Path", "latched"),
-    TopicSpec("/cosfly/viz/boxes", "visualization_msgs/msg/ImageMarker", "reliable"),
+    TopicSpec(topics.TOPIC_PATH, "nav_msgs/msg/Path", "latched"),
+    TopicSpec(topics.TOPIC_VIZ, "visualization_msgs/msg/ImageMarker", "reliable"),
 )
 # Not /cosfly/sim/expert_chunk: the bridge computes the expert's chunk only while someone
 # subscribes to it, so recording it by default would change the run it records.
-CLOCK_TOPIC = TopicSpec("/clock", "rosgraph_msgs/msg/Clock", "reliable")
+CLOCK_TOPIC = TopicSpec(topics.TOPIC_CLOCK, "rosgraph_msgs/msg/Clock", "reliable")
 
 
 @dataclass

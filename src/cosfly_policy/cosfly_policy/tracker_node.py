@@ -10,6 +10,19 @@ from __future__ import annotations
 import logging
 import sys
 
+from cosfly_sim.topics import (
+    TOPIC_CAMERA_INFO,
+    TOPIC_CMD,
+    TOPIC_EXPERT_CHUNK,
+    TOPIC_IMAGE,
+    TOPIC_OUTPUT,
+    TOPIC_POSE,
+    TOPIC_PROMPT,
+    TOPIC_STATUS,
+    TOPIC_TRUTH,
+    TOPIC_VIZ,
+)
+
 USAGE = """\
 usage: ros2 run cosfly_policy tracker [--help] [--ros-args -p NAME:=VALUE ...]
 
@@ -57,17 +70,6 @@ example:
 """
 
 POLICIES = ("cosfly-vla", "openvla-style", "servo", "expert")
-
-TOPIC_IMAGE = "/cosfly/camera/image_raw"
-TOPIC_CAMERA_INFO = "/cosfly/camera/camera_info"
-TOPIC_POSE = "/cosfly/uav/pose"
-TOPIC_TRUTH = "/cosfly/target/truth"
-TOPIC_PROMPT = "/cosfly/task/prompt"
-TOPIC_STATUS = "/cosfly/episode/status"
-TOPIC_EXPERT = "/cosfly/sim/expert_chunk"
-TOPIC_OUTPUT = "/cosfly/tracker/output"
-TOPIC_WAYPOINT = "/cosfly/cmd/waypoint"
-TOPIC_VIZ = "/cosfly/viz/boxes"
 
 
 LEARNED = ("cosfly-vla", "openvla-style")
@@ -262,7 +264,7 @@ class TrackerNode(Node):
         volatile_any = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 
         self.pub_output = self.create_publisher(TrackerOutput, TOPIC_OUTPUT, reliable)
-        self.pub_waypoint = self.create_publisher(WaypointDelta, TOPIC_WAYPOINT, reliable)
+        self.pub_waypoint = self.create_publisher(WaypointDelta, TOPIC_CMD, reliable)
         self.pub_viz = self.create_publisher(ImageMarker, TOPIC_VIZ, reliable)
 
         # The status subscription comes first: when a new episode's status and its first
@@ -379,7 +381,9 @@ class TrackerNode(Node):
             reliability=ReliabilityPolicy.RELIABLE,
             durability=DurabilityPolicy.TRANSIENT_LOCAL,
         )
-        self.create_subscription(TrackerOutput, TOPIC_EXPERT, self._guarded(on_chunk), latched)
+        self.create_subscription(
+            TrackerOutput, TOPIC_EXPERT_CHUNK, self._guarded(on_chunk), latched
+        )
 
     def _poll(self) -> None:
         self._publish(self.core.poll())

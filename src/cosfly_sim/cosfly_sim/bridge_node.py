@@ -58,18 +58,19 @@ from cosfly_sim.bridge_core import (
 )
 from cosfly_sim.limits import FRAME_DT
 from cosfly_sim.ros_logging import route_to_ros
-
-TOPIC_IMAGE = "/cosfly/camera/image_raw"
-TOPIC_CAMERA_INFO = "/cosfly/camera/camera_info"
-TOPIC_POSE = "/cosfly/uav/pose"
-TOPIC_TRUTH = "/cosfly/target/truth"
-TOPIC_STATUS = "/cosfly/episode/status"
-TOPIC_PATH = "/cosfly/expert/path"
-TOPIC_PROMPT = "/cosfly/task/prompt"
-TOPIC_CMD = "/cosfly/cmd/waypoint"
-TOPIC_EXPERT_CHUNK = "/cosfly/sim/expert_chunk"
-TOPIC_RENDER_POSE = "/cosfly/sim/render_pose"
-SERVICE_RESET = "/cosfly/sim/reset"
+from cosfly_sim.topics import (  # noqa: F401  (re-exported for the tests)
+    SERVICE_RESET,
+    TOPIC_CAMERA_INFO,
+    TOPIC_CMD,
+    TOPIC_EXPERT_CHUNK,
+    TOPIC_IMAGE,
+    TOPIC_PATH,
+    TOPIC_POSE,
+    TOPIC_PROMPT,
+    TOPIC_RENDER_POSE,
+    TOPIC_STATUS,
+    TOPIC_TRUTH,
+)
 
 RELIABLE_10 = QoSProfile(
     depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST

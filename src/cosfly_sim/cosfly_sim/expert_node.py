@@ -38,8 +38,8 @@ from cosfly_sim.bridge_node import (
 )
 from cosfly_sim.expert_policy import ExpertPolicy
 from cosfly_sim.limits import IMAGE_HEIGHT, IMAGE_WIDTH
+from cosfly_sim.topics import TOPIC_OUTPUT
 
-TOPIC_TRACKER_OUTPUT = "/cosfly/tracker/output"
 _STATE_NAMES = {
     EpisodeStatus.RUNNING: "RUNNING",
     EpisodeStatus.DONE: "DONE",
@@ -55,7 +55,7 @@ class ExpertNode(Node):
         self.prompt = ""
         self.episode_id = ""
         self.pub_cmd = self.create_publisher(WaypointDelta, TOPIC_CMD, RELIABLE_10)
-        self.pub_out = self.create_publisher(TrackerOutput, TOPIC_TRACKER_OUTPUT, RELIABLE_10)
+        self.pub_out = self.create_publisher(TrackerOutput, TOPIC_OUTPUT, RELIABLE_10)
         self.create_subscription(TrackerOutput, TOPIC_EXPERT_CHUNK, self._on_chunk, LATCHED_1)
         self.create_subscription(EpisodeStatus, TOPIC_STATUS, self._on_status, RELIABLE_10)
         self.create_subscription(String, TOPIC_PROMPT, self._on_prompt, LATCHED_1)

@@ -32,6 +32,7 @@ from cosfly_sim.mavlink.bridge import (
 )
 from cosfly_sim.mavlink.pose import VehiclePose
 from cosfly_sim.ros_logging import route_to_ros
+from cosfly_sim.topics import TOPIC_CMD, TOPIC_POSE
 
 DIAGNOSTIC_NAME = "cosfly/mavlink_bridge"
 
@@ -64,9 +65,9 @@ class MavlinkBridgeNode(Node):
         route_to_ros(self, "cosfly.mavlink")
 
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        self.pose_pub = self.create_publisher(PoseStamped, "/cosfly/uav/pose", reliable)
+        self.pose_pub = self.create_publisher(PoseStamped, TOPIC_POSE, reliable)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", reliable)
-        self.create_subscription(WaypointDelta, "/cosfly/cmd/waypoint", self._on_waypoint, reliable)
+        self.create_subscription(WaypointDelta, TOPIC_CMD, self._on_waypoint, reliable)
         self.core = MavlinkBridge(
             config, on_pose=self._publish_pose, on_status=self._publish_status
         )
