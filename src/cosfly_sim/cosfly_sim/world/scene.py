@@ -10,7 +10,7 @@ import numpy as np
 import pybullet as pb
 
 from .layout import CityLayout, Part, Prop
-from .textures import TextureCache, building_visual
+from .textures import TextureCache, building_visual, mesh_lists
 
 # Collision filter groups. Rays of the visibility test use RAY_MASK, so they ignore the
 # target (its own bodies never block it) and the UAV (the camera sits inside it).
@@ -153,29 +153,36 @@ def build_scene(layout: CityLayout, client: int) -> Scene:
 
 def spawn_ground_mesh(rects, rgba, client: int, cell: float = 15.0) -> int:
     """One visual-only mesh of upward-facing rectangles (x0, x1, y0, y1, z)."""
-    vertices: list[list[float]] = []
-    indices: list[int] = []
-    for x0, x1, y0, y1, z in rects:
-        nx = max(1, int(math.ceil((x1 - x0) / cell)))
-        ny = max(1, int(math.ceil((y1 - y0) / cell)))
-        gx = np.linspace(x0, x1, nx + 1)
-        gy = np.linspace(y0, y1, ny + 1)
-        for a in range(nx):
-            for b in range(ny):
-                k = len(vertices)
-                vertices += [
-                    [gx[a], gy[b], z],
-                    [gx[a + 1], gy[b], z],
-                    [gx[a + 1], gy[b + 1], z],
-                    [gx[a], gy[b + 1], z],
-                ]
-                indices += [k, k + 1, k + 2, k, k + 2, k + 3]
+
+    def build():
+        vertices: list[list[float]] = []
+        indices: list[int] = []
+        for x0, x1, y0, y1, z in rects:
+            nx = max(1, int(math.ceil((x1 - x0) / cell)))
+            ny = max(1, int(math.ceil((y1 - y0) / cell)))
+            gx = np.linspace(x0, x1, nx + 1)
+            gy = np.linspace(y0, y1, ny + 1)
+            for a in range(nx):
+                for b in range(ny):
+                    k = len(vertices)
+                    vertices += [
+                        [gx[a], gy[b], z],
+                        [gx[a + 1], gy[b], z],
+                        [gx[a + 1], gy[b + 1], z],
+                        [gx[a], gy[b + 1], z],
+                    ]
+                    indices += [k, k + 1, k + 2, k, k + 2, k + 3]
+        vertices = [[float(v) for v in vert] for vert in vertices]
+        return vertices, indices, [[0.0, 0.0, 1.0]] * len(vertices), [[0.0, 0.0]] * len(vertices)
+
+    key = ("ground", cell, tuple(tuple(float(v) for v in r) for r in rects))
+    vertices, indices, normals, uvs = mesh_lists(key, build)  # see textures.mesh_lists
     visual = pb.createVisualShape(
         pb.GEOM_MESH,
-        vertices=[[float(v) for v in vert] for vert in vertices],
+        vertices=vertices,
         indices=indices,
-        normals=[[0.0, 0.0, 1.0]] * len(vertices),
-        uvs=[[0.0, 0.0]] * len(vertices),
+        normals=normals,
+        uvs=uvs,
         rgbaColor=list(rgba),
         physicsClientId=client,
     )

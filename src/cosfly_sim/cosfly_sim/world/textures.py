@@ -99,12 +99,32 @@ def box_shell_mesh(boxes) -> tuple[list, list, list, list]:
     return verts, idx, uvs, normals
 
 
+# PyBullet's createVisualShape keeps a reference to the mesh lists it is given, so they are
+# never freed (about 1.6 MB per downtown map build, measured with tracemalloc). The lists of
+# each mesh are therefore built once per process and handed over again when the same map is
+# rebuilt: what stays alive is bounded by the number of distinct maps, not of episodes.
+_MESH_LISTS: dict[tuple, tuple] = {}
+
+
+def mesh_lists(key: tuple, build) -> tuple:
+    """``build()``'s mesh lists for ``key``, built once per process (see above)."""
+    lists = _MESH_LISTS.get(key)
+    if lists is None:
+        lists = _MESH_LISTS[key] = build()
+    return lists
+
+
 def building_visual(boxes, rgba, client: int) -> int:
-    verts, idx, uvs, normals = box_shell_mesh(boxes)
+    def build():
+        verts, idx, uvs, normals = box_shell_mesh(boxes)
+        return [[float(v) for v in p] for p in verts], idx, uvs, normals
+
+    key = ("building", tuple(tuple(float(v) for v in np.ravel(part)) for part in boxes))
+    vertices, indices, uvs, normals = mesh_lists(key, build)
     return pb.createVisualShape(
         pb.GEOM_MESH,
-        vertices=[[float(v) for v in p] for p in verts],
-        indices=idx,
+        vertices=vertices,
+        indices=indices,
         uvs=uvs,
         normals=normals,
         rgbaColor=list(rgba),
