@@ -22,6 +22,7 @@ setup(
             "evaluator = cosfly_eval.evaluator_node:main",
             "cosfly-eval = cosfly_eval.cli:main",
             "cosfly-bag = cosfly_eval.bag_cli:main",
+            "cosfly-compare = cosfly_eval.compare:main",
         ],
     },
 )

@@ -15,11 +15,13 @@ import torch
 from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint
 from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
 from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
+from cosfly_policy.policies import make_policy
 from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
+from cosfly_policy.policies.openvla_style import OpenVLAStyle, OpenVLAStyleConfig
 from cosfly_policy.training import cli
 from cosfly_policy.training.dataset import SampleDataset, read_jsonl, sample_window
 from cosfly_policy.training.objective import sft_loss
-from cosfly_policy.training.stages import STAGE_CONFIGS, STAGES
+from cosfly_policy.training.stages import BASELINE_STAGES, STAGE_CONFIGS, STAGES
 from cosfly_policy.training.trainer import ConfigMismatch, run_stage
 
 torch.set_num_threads(1)
@@ -40,7 +42,7 @@ def _tensors(path: Path) -> dict[str, torch.Tensor]:
 @pytest.fixture(scope="module")
 def all_stages(data_root, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("runs")
-    for stage in STAGES:
+    for stage in (*STAGES, *BASELINE_STAGES):
         run_stage(stage, stage_config(stage, data_root, out), progress=False)
     return out
 
@@ -86,6 +88,25 @@ def test_stages_train_what_they_should(all_stages):
     assert not changed(nat, warm, "backbone.tok_emb.weight")
     cot = _tensors(all_stages / "cot" / "checkpoint")
     assert changed(cot, nat, "backbone.tok_emb.weight")
+
+
+def test_the_openvla_style_stage_trains_its_decoder_on_the_cpt_backbone(all_stages, data_root):
+    d = all_stages / "openvla-style"
+    rows = [json.loads(x) for x in (d / "loss.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2] and all(np.isfinite(r["act"]) for r in rows)
+    policy = make_policy("openvla-style", checkpoint=d / "checkpoint")
+    trained = policy.model.state_dict()
+    cpt = _tensors(all_stages / "cpt" / "checkpoint")
+    torch.manual_seed(0)
+    fresh = OpenVLAStyle(OpenVLAStyleConfig(vla=CosFlyVLAConfig.tiny())).state_dict()
+    # The frozen vision embedding is the CPT one; the token decoder trained from its init.
+    assert torch.equal(trained["backbone.frame_patch.weight"], cpt["backbone.frame_patch.weight"])
+    assert not torch.equal(trained["backbone.frame_patch.weight"],
+                           fresh["backbone.frame_patch.weight"])  # fmt: skip
+    decoder = [k for k in trained if k.startswith("decoder.")]
+    assert decoder and any(not torch.equal(trained[k], fresh[k]) for k in decoder)
+    rows, _ = read_jsonl(data_root / "samples" / "sft.jsonl", "track")
+    assert policy.predict(sample_window(data_root, rows[0])).is_finite()
 
 
 def test_objective_equals_model_forward_with_the_same_noise(data_root):

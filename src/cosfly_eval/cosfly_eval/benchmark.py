@@ -8,6 +8,13 @@ are skipped, so an interrupted run resumes where it stopped.
 
     DIR/seed-<s>/bags/     recorder output (one folder of segments per episode)
     DIR/seed-<s>/logs/     each node's log
+    (with --workers N: bags/worker-<i>/ and logs/worker-<i>/, one node graph per worker)
+
+``--workers N`` splits each seed's episodes over N node graphs running at once, each on its
+own DDS domain: as threads of this process by default, or as Ray tasks with ``--ray local``
+(``ray.init(num_cpus=N)``) or ``--ray ADDRESS`` (an existing cluster; every node needs this
+workspace at the same path). A worker that fails loses only its own episodes, which the
+report lists as missing and a rerun flies again.
     DIR/report.json        DESIGN.md's report schema, pooled over seeds
     DIR/report.csv, DIR/report.md, DIR/plots/
 """
@@ -44,14 +51,32 @@ class Run:
     seed: int
     episode_ids: list[str]
     root: Path
+    shard: str = ""  # "worker-<i>" when the seed's episodes are split over workers
+    domain: str = ""  # ROS_DOMAIN_ID; "" = derived from this process and the seed
 
     @property
     def bags(self) -> Path:
-        return self.root / "bags"
+        return self.root / "bags" / self.shard if self.shard else self.root / "bags"
 
     @property
     def logs(self) -> Path:
-        return self.root / "logs"
+        return self.root / "logs" / self.shard if self.shard else self.root / "logs"
+
+    def shards(self, workers: int) -> list[Run]:
+        """This run's episodes dealt round-robin over ``workers`` runs on distinct domains."""
+        if workers <= 1 or len(self.episode_ids) <= 1:
+            return [self]
+        base = int(_domain_id(self.seed)) - 1
+        return [
+            Run(
+                self.seed,
+                self.episode_ids[i::workers],
+                self.root,
+                f"worker-{i}",
+                str(1 + (base + i) % 200),
+            )  # fmt: skip
+            for i in range(min(workers, len(self.episode_ids)))
+        ]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -127,6 +152,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="wall seconds allowed per episode",
     )
     p.add_argument("--no-plots", action="store_true", help="skip the per-episode plots")
+    p.add_argument(
+        "--workers", type=int, default=1, metavar="N",
+        help="node graphs flying episodes at once (default 1; each needs about one core)",
+    )  # fmt: skip
+    p.add_argument(
+        "--ray", default="off", metavar="off|local|ADDRESS",
+        help="run the workers as Ray tasks: local = ray.init(num_cpus=N), or a cluster "
+        "address such as auto or ray://host:10001 (default off: threads of this process)",
+    )  # fmt: skip
     return p
 
 
@@ -208,9 +242,8 @@ class StatusWatcher:
 
         from cosfly_msgs.msg import EpisodeStatus
 
-        os.environ["ROS_DOMAIN_ID"] = domain
         self.context = rclpy.Context()
-        rclpy.init(context=self.context)
+        rclpy.init(context=self.context, domain_id=int(domain))
         self.node = rclpy.create_node("cosfly_benchmark_watch", context=self.context)
         self.finished: dict[str, str] = {}
         self.current = ""
@@ -252,7 +285,7 @@ def fly(run: Run, args: argparse.Namespace, bar: tqdm, on_tick: Callable | None 
     samples their memory)."""
     run.logs.mkdir(parents=True, exist_ok=True)
     run.bags.mkdir(parents=True, exist_ok=True)
-    domain = _domain_id(run.seed)
+    domain = run.domain or _domain_id(run.seed)
     env = dict(os.environ, ROS_DOMAIN_ID=domain, PYTHONUNBUFFERED="1")
     stamp = time.strftime("%Y%m%d-%H%M%S")
     recorder = _start(
@@ -336,6 +369,57 @@ def fly(run: Run, args: argparse.Namespace, bar: tqdm, on_tick: Callable | None 
         bar.update(max(0, finished - done_before))
 
 
+class _Counter:
+    """A stand-in progress bar for a remote worker (its bar cannot reach the driver)."""
+
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def set_postfix_str(self, text: str) -> None:
+        pass
+
+
+def _fly_remote(run: Run, args: argparse.Namespace) -> int:
+    fly(run, args, _Counter())
+    return len(recorded_episodes(run.bags) & set(run.episode_ids))
+
+
+def fly_shards(shards: Sequence[Run], args: argparse.Namespace, bar: tqdm) -> None:
+    """Fly every shard at once: threads here, or Ray tasks with ``--ray``."""
+    if len(shards) == 1 and args.ray == "off":
+        fly(shards[0], args, bar)
+        return
+    if args.ray == "off":
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(len(shards)) as pool:
+            for future in [pool.submit(fly, shard, args, bar) for shard in shards]:
+                future.result()
+        return
+    import ray
+
+    owns = not ray.is_initialized()
+    if owns:
+        if args.ray == "local":
+            ray.init(num_cpus=max(1, args.workers), include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=args.ray, include_dashboard=False, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1, max_retries=0)(_fly_remote)
+        pending = {task.remote(shard, args): shard for shard in shards}
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            shard = pending.pop(ready[0])
+            try:
+                bar.update(ray.get(ready[0]))
+            except Exception as exc:  # a dead worker loses only its own episodes
+                tqdm.write(f"[benchmark] {shard.shard} failed ({type(exc).__name__}: {exc}); "
+                           f"its {len(shard.episode_ids)} episode(s) stay unrecorded")  # fmt: skip
+    finally:
+        if owns:
+            ray.shutdown()
+
+
 def evaluate(out: Path, runs: Sequence[Run], plots: bool) -> int:
     """Score each seed's bags, then pool the seeds into DIR/report.*."""
     from cosfly_eval import cli
@@ -372,6 +456,8 @@ def evaluate(out: Path, runs: Sequence[Run], plots: bool) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.workers < 1:
+        raise SystemExit(f"--workers must be >= 1, got {args.workers}")
     episode_ids = select_episodes(args)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "benchmark.json").write_text(
@@ -391,11 +477,13 @@ def main(argv: list[str] | None = None) -> int:
         total += len(run.episode_ids)
     print(
         f"[benchmark] {args.policy} on {args.suite}: {len(episode_ids)} episode(s) x {len(runs)} seed(s), mode {args.mode}"
+        + (f", {args.workers} workers" + (f" on Ray ({args.ray})" if args.ray != "off" else ""))
+        * (args.workers > 1 or args.ray != "off")
     )
     with tqdm(total=total, unit="episode", desc="benchmark") as bar:
         for run in runs:
             if run.episode_ids:
-                fly(run, args, bar)
+                fly_shards(run.shards(args.workers), args, bar)
     code = evaluate(args.out, runs, plots=not args.no_plots)
     print(f"[benchmark] report: {args.out / 'report.json'}, tables: {args.out / 'report.md'}")
     return code

@@ -197,14 +197,23 @@ def evaluate_records(records: list[Record], run: str = "") -> Evaluation:
 def evaluate_bags(
     paths: Sequence[Path | str], skip_images: bool = True, run: str = "", progress: bool = False
 ) -> Evaluation:
-    """Evaluate every episode found in the bags at or under ``paths``."""
+    """Evaluate every episode found in the bags at or under ``paths``.
+
+    Messages are assembled into episodes per recording (a recorder's output folder, the
+    segment's grandparent: ``rec-*/<episode>/seg-*``): recordings of node graphs that ran at
+    the same time (``scripts/benchmark --workers``) overlap in time and must not mix."""
     bags, errors = discover(paths)
-    records: list[Record] = []
+    recordings: dict[Path, list[Record]] = {}
     for bag in tqdm(bags, desc="reading bags", unit="bag", disable=not progress, leave=False):
         recs, errs = read_bag(bag, skip_images)
-        records += recs
+        recordings.setdefault(bag.parent.parent, []).extend(recs)
         errors += errs
-    evaluation = evaluate_records(records, run)
+    evaluation = Evaluation()
+    for records in recordings.values():
+        part = evaluate_records(records, run)
+        evaluation.results += part.results
+        evaluation.episodes += part.episodes
+        evaluation.orphans.update(part.orphans)
     evaluation.errors = errors
     evaluation.bags = bags
     if not evaluation.results and bags and not errors:

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from cosfly_policy.training.stages import STAGE_CONFIGS, STAGES, DataConfig
+from cosfly_policy.training.stages import BASELINE_STAGES, STAGE_CONFIGS, STAGES, DataConfig
 
 log = logging.getLogger("cosfly-train")
 
@@ -161,10 +161,16 @@ def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="cosfly-train",
         description=__doc__.split("\n\n")[0],
-        epilog="Stages: data, " + ", ".join(STAGES) + ", all. Show a stage's config "
+        epilog="Stages: data, "
+        + ", ".join(STAGES)
+        + ", all; baseline: "
+        + ", ".join(BASELINE_STAGES)
+        + " (from the cpt checkpoint). Show a stage's config "
         "with `cosfly-train STAGE --print-config`.",
     )
-    parser.add_argument("command", choices=["data", *STAGES, "all"], help="what to run")
+    parser.add_argument(
+        "command", choices=["data", *STAGES, "all", *BASELINE_STAGES], help="what to run"
+    )
     parser.add_argument("--config", help="YAML file overriding the stage config")
     parser.add_argument(
         "--set",
@@ -175,7 +181,9 @@ def make_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--data", help="data folder (default: data/)")
     parser.add_argument("--out", help="run folder (default: runs/train/)")
-    parser.add_argument("--export", help="`all`: copy the final checkpoint here")
+    parser.add_argument(
+        "--export", help="copy the final checkpoint here (e.g. the package's checkpoints/)"
+    )
     parser.add_argument("--print-config", action="store_true", help="print the config and exit")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser

@@ -117,16 +117,31 @@ def lm_only_loss(
     return {"total": lm * _world(), "lm": lm}
 
 
-class Objective(nn.Module):
-    """Wraps the model so DDP sees one ``forward`` (its gradient hooks fire there)."""
+def token_loss(model, inputs: ModelInputs, targets: Targets) -> dict[str, torch.Tensor]:
+    """The OpenVLA-style baseline's own loss (token CE, box, visibility). It averages over
+    the local batch, so unlike the terms above it is exact under DDP only when every rank
+    holds the same number of samples (true whenever batch_size divides by the ranks)."""
+    losses = model(inputs, targets)
+    terms = {k: getattr(losses, k) for k in ("act", "box", "vis", "lm")}
+    world = _world()
+    terms = {k: v / world for k, v in terms.items()}  # summed over ranks by reduce_for_log
+    terms["total"] = losses.total
+    return terms
 
-    def __init__(self, model: CosFlyVLA, kind: str) -> None:
+
+class Objective(nn.Module):
+    """Wraps the model so DDP sees one ``forward`` (its gradient hooks fire there).
+    kind: "sft" (CosFly-VLA), "cpt" (LM only) or "tokens" (the OpenVLA-style baseline)."""
+
+    def __init__(self, model: nn.Module, kind: str) -> None:
         super().__init__()
         self.model, self.kind = model, kind
 
     def forward(self, inputs, targets, x0=None, t=None) -> dict[str, torch.Tensor]:
         if self.kind == "cpt":
             return lm_only_loss(self.model, inputs, targets)
+        if self.kind == "tokens":
+            return token_loss(self.model, inputs, targets)
         return sft_loss(self.model, inputs, targets, x0, t)
 
 

@@ -25,8 +25,10 @@ from typing import Any
 from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
 
 STAGES = ("cpt", "sft-warmup", "sft-natural", "sft-hard", "cot")
+# The OpenVLA-style baseline is not part of `all`: one stage from the same CPT backbone.
+BASELINE_STAGES = ("openvla-style",)
 PREVIOUS = {"sft-warmup": "cpt", "sft-natural": "sft-warmup", "sft-hard": "sft-natural",
-            "cot": "sft-hard"}  # fmt: skip
+            "cot": "sft-hard", "openvla-style": "cpt"}  # fmt: skip
 
 
 @dataclass
@@ -34,8 +36,8 @@ class DataConfig:
     """``cosfly-train data``: expert rollouts -> trajectories, samples, statistics."""
 
     suite: str = "train"  # a suite name or a suite JSON file (cosfly_sim.suites.load_suite)
-    episodes: int = 64  # N evenly spaced episodes of the suite (0: all); 64 of the 128
-    # train episodes keep `cosfly-train all` within ~2 h on a 2-core machine
+    episodes: int = 48  # N evenly spaced episodes of the suite (0: all); 48 keep
+    # `cosfly-train all` within ~1.5 h on a 2-core machine (docs/model-card.md)
     planned_frames: int = 0  # override the episodes' length (0: keep)
     workers: int = 2  # rollout processes, one TrackingEnv each
     data_dir: str = "data"
@@ -72,32 +74,33 @@ class StageConfig:
     device: str = "cpu"
 
 
-# Step counts of the shipped default: 1,450 steps x 16 = 23k samples, ~50-100 min of the
+# Step counts of the shipped default: 1,050 steps x 16 = 17k samples, ~40-70 min of the
 # 2-core machine at the 4-8 samples/s bench/train_speed.py measures (docs/benchmarks.md).
 
 
 @dataclass
 class CPTConfig(StageConfig):
-    steps: int = 200
+    steps: int = 150
     lr: float = 1e-3
 
 
 @dataclass
 class WarmupConfig(StageConfig):
-    steps: int = 200
+    steps: int = 150
     lr: float = 2e-3
 
 
 @dataclass
 class NaturalConfig(StageConfig):
-    steps: int = 500
+    steps: int = 350
     lr: float = 5e-4
 
 
 @dataclass
 class HardConfig(StageConfig):
-    steps: int = 400
+    steps: int = 300
     lr: float = 3e-4
+    predicted_history_p: float = 0.2  # robust under history_source:=predicted too
     long_occ_quota: float = 0.15
     weights: dict[str, float] = field(default_factory=lambda: {
         "cruise": 1.0, "turn": 1.5, "avoid_loose": 2.0, "avoid_tight": 3.0,
@@ -107,14 +110,25 @@ class HardConfig(StageConfig):
 
 @dataclass
 class CoTConfig(StageConfig):
-    steps: int = 150
+    steps: int = 100
     lr: float = 2e-4
     lambda_lm: float = 0.1
+    predicted_history_p: float = 0.2
+
+
+@dataclass
+class OpenVLAStyleStageConfig(HardConfig):
+    """The OpenVLA-style baseline (policies/openvla_style.py) in one stage: from the CPT
+    backbone, its token decoder, connectors, heads, queries and the top blocks train on the
+    natural + miner windows with the Stage-3 curriculum sampler."""
+
+    steps: int = 400
+    lr: float = 1e-3
 
 
 STAGE_CONFIGS: dict[str, type[StageConfig]] = {
     "cpt": CPTConfig, "sft-warmup": WarmupConfig, "sft-natural": NaturalConfig,
-    "sft-hard": HardConfig, "cot": CoTConfig,
+    "sft-hard": HardConfig, "cot": CoTConfig, "openvla-style": OpenVLAStyleStageConfig,
 }  # fmt: skip
 
 
@@ -136,13 +150,15 @@ def model_config(cfg: StageConfig) -> CosFlyVLAConfig:
 def set_trainable(model, stage: str, cfg: StageConfig) -> list[str]:
     """Freeze everything, then unfreeze what ``stage`` trains (module docstring); returns
     the trainable parameter names."""
-    qwen = model.config.backbone.kind == "qwen3_5"
+    config = getattr(model.config, "vla", model.config)  # OpenVLAStyleConfig wraps one
+    qwen = config.backbone.kind == "qwen3_5"
     backbone = model.backbone
+    adapted = ("sft-natural", "sft-hard", "cot", "openvla-style")
     if qwen:
-        backbone.set_lora_enabled(stage in ("sft-natural", "sft-hard", "cot"))
+        backbone.set_lora_enabled(stage in adapted)
     for p in model.parameters():
         p.requires_grad_(False)
-    heads = ("connectors.", "action_expert.", "box_head.", "vis_head.")
+    heads = ("connectors.", "action_expert.", "decoder.", "box_head.", "vis_head.")
     queries = ("backbone.query_embed", "backbone.added_embed") if qwen else ("backbone.queries",)
     chosen = []
     for name, p in model.named_parameters():
@@ -154,11 +170,11 @@ def set_trainable(model, stage: str, cfg: StageConfig) -> list[str]:
             train = train and not name.startswith(("backbone.queries", "backbone.query_embed"))
         else:
             train = name.startswith(heads) or name.startswith(queries)
-            if stage in ("sft-natural", "sft-hard", "cot"):
+            if stage in adapted:
                 if qwen:
                     train = train or "lora_" in name
                 else:
-                    n = model.config.backbone.tinyvl.num_layers
+                    n = config.backbone.tinyvl.num_layers
                     top = tuple(
                         f"backbone.blocks.{i}." for i in range(max(0, n - cfg.top_blocks), n)
                     )

@@ -36,8 +36,14 @@ from cosfly_policy.models.cosfly_vla.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from cosfly_policy.models.cosfly_vla.configuration import config_differences
+from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig, config_differences
 from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
+from cosfly_policy.policies.openvla_style import (
+    OpenVLAStyle,
+    OpenVLAStyleConfig,
+    load_openvla_checkpoint,
+    save_openvla_checkpoint,
+)
 from cosfly_policy.training.buckets import BUCKETS, CurriculumSampler, CurriculumWeights
 from cosfly_policy.training.dataset import DataError, SampleDataset
 from cosfly_policy.training.objective import Objective, reduce_for_log, sample_noise
@@ -106,16 +112,39 @@ def _datasets(stage: str, cfg: StageConfig, config) -> SampleDataset:
         return SampleDataset(root, [samples / "cot.jsonl"], "cot", config, cfg.strict_data,
                              predicted_history_p=cfg.predicted_history_p, seed=cfg.seed)  # fmt: skip
     sources = ("sim-expert",) if stage in ("sft-warmup", "sft-natural") else None
+    # openvla-style: natural + miner windows, like sft-hard
     return SampleDataset(root, [samples / "sft.jsonl"], "track", config, cfg.strict_data, sources,
                          predicted_history_p=cfg.predicted_history_p, seed=cfg.seed)  # fmt: skip
 
 
-def _initial_model(stage: str, cfg: StageConfig, out: Path) -> CosFlyVLA:
-    """A fresh model (seeded), loaded from the init checkpoint where there is one. The CPT
-    checkpoint contributes only its backbone (its heads never trained)."""
+def _new_model(stage: str, cfg: StageConfig):
     config = model_config(cfg)
     torch.manual_seed(cfg.seed)
-    model = CosFlyVLA(config)
+    if stage == "openvla-style":
+        return OpenVLAStyle(OpenVLAStyleConfig(vla=config))
+    return CosFlyVLA(config)
+
+
+def _vla_config(model) -> CosFlyVLAConfig:
+    return getattr(model.config, "vla", model.config)  # OpenVLAStyleConfig wraps one
+
+
+def _load_stage_checkpoint(stage: str, path: Path):
+    return load_openvla_checkpoint(path) if stage == "openvla-style" else load_checkpoint(path)
+
+
+def _save_stage_checkpoint(model, path: Path, metadata: dict) -> None:
+    if isinstance(model, OpenVLAStyle):
+        save_openvla_checkpoint(model, path, metadata=metadata)
+    else:
+        save_checkpoint(model, path, metadata=metadata)
+
+
+def _initial_model(stage: str, cfg: StageConfig, out: Path):
+    """A fresh model (seeded), loaded from the init checkpoint where there is one. The CPT
+    checkpoint contributes only its backbone (its heads never trained)."""
+    model = _new_model(stage, cfg)
+    config = _vla_config(model)
     init = cfg.init or (
         str(stage_dir(cfg, PREVIOUS[stage]) / "checkpoint") if stage in PREVIOUS else ""
     )
@@ -134,7 +163,7 @@ def _initial_model(stage: str, cfg: StageConfig, out: Path) -> CosFlyVLA:
     if diffs:
         raise CheckpointError(f"init checkpoint {init}: model config differs: " + "; ".join(diffs))
     state = source.state_dict()
-    if stage == "sft-warmup":
+    if stage in ("sft-warmup", "openvla-style"):
         state = {k: v for k, v in state.items() if k.startswith("backbone.")}
     missing = model.load_state_dict(state, strict=False).missing_keys
     log.info("%s: started from %s (%d keys kept at init)", stage, init, len(missing))
@@ -155,7 +184,7 @@ class _Batches:
         self.n, self.seed, self.size = len(data), cfg.seed, cfg.batch_size
         self.curriculum = None
         self.bucket_counts: dict[str, int] = {}
-        if stage in ("sft-hard", "cot"):
+        if stage in ("sft-hard", "cot", "openvla-style"):
             weights = CurriculumWeights(
                 weights=dict(getattr(cfg, "weights", CurriculumWeights().weights)),
                 long_occ_quota=getattr(cfg, "long_occ_quota", 0.15),
@@ -220,11 +249,15 @@ def run_stage(stage: str, cfg: StageConfig, progress: bool = True) -> Path:
         out.mkdir(parents=True, exist_ok=True)
         (out / "train_config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
 
-    model = load_checkpoint(out / "checkpoint") if resume else _initial_model(stage, cfg, out)
-    model.config.loss.lm = cfg.lambda_lm
+    if resume:
+        model = _load_stage_checkpoint(stage, out / "checkpoint")
+    else:
+        model = _initial_model(stage, cfg, out)
+    config = _vla_config(model)
+    config.loss.lm = cfg.lambda_lm
     trainable = set_trainable(model, stage, cfg)
     model.to(device).train()
-    data = _datasets(stage, cfg, model.config)
+    data = _datasets(stage, cfg, config)
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     start = 0
@@ -235,7 +268,8 @@ def run_stage(stage: str, cfg: StageConfig, progress: bool = True) -> Path:
         log.info("%s: resuming at step %d from %s", stage, start, out)
         if rank == 0:
             _truncate_log(out / "loss.jsonl", start)
-    objective = Objective(model, "cpt" if stage == "cpt" else "sft")
+    kinds = {"cpt": "cpt", "openvla-style": "tokens"}
+    objective = Objective(model, kinds.get(stage, "sft"))
     wrapped = DistributedDataParallel(objective) if world > 1 else objective
     batches = _Batches(stage, data, cfg)
     if rank == 0:
@@ -244,7 +278,7 @@ def run_stage(stage: str, cfg: StageConfig, progress: bool = True) -> Path:
     log_file = open(out / "loss.jsonl", "a") if rank == 0 else None
     bar = tqdm(range(start, cfg.steps), desc=stage, unit="step",
                disable=not progress or rank != 0, initial=start, total=cfg.steps)  # fmt: skip
-    horizon = model.config.action_expert.horizon
+    horizon = config.action_expert.horizon
     seen = 0
     for step in bar:
         t0 = time.perf_counter()
@@ -320,7 +354,7 @@ def _save(model, optimizer, out: Path, stage: str, step: int, rank: int, data) -
     if rank != 0:
         return
     meta = {"stage": stage, "step": step, "skipped_samples": dict(data.skipped)}
-    save_checkpoint(model, out / "checkpoint", metadata=meta)
+    _save_stage_checkpoint(model, out / "checkpoint", meta)
     tmp = out / "state.pt.tmp"
     torch.save({"optimizer": optimizer.state_dict(), "step": step}, tmp)
     tmp.replace(out / "state.pt")
