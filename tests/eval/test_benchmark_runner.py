@@ -92,7 +92,7 @@ def test_benchmark_spreads_episodes_over_ray_workers(tmp_path_factory, tmp_path)
     report = json.loads((out / "report.json").read_text())
     assert sorted(e["episode_id"] for e in report["episodes"]) == sorted(ids)
     assert all(e["valid"] and e["frames"] == FRAMES for e in report["episodes"])
-    # Each worker flew its own share into its own folder.
+    # Each worker flew its own share (round robin) into its own folder.
     for i, episode_id in enumerate(ids):
         bags = out / "seed-0" / "bags" / f"worker-{i}"
-        assert list(bags.rglob("metadata.yaml")), f"worker-{i} recorded nothing"
+        assert list(bags.glob(f"rec-*/{episode_id}/seg-*/metadata.yaml")), f"worker-{i}"
