@@ -23,6 +23,7 @@ setup(
             "cosfly-eval = cosfly_eval.cli:main",
             "cosfly-bag = cosfly_eval.bag_cli:main",
             "cosfly-compare = cosfly_eval.compare:main",
+            "cosfly-openloop = cosfly_eval.openloop_cli:main",
         ],
     },
 )
