@@ -81,3 +81,10 @@ def test_one_group_in_the_simulator_trains_only_the_action_expert(spec, tmp_path
     model = load_checkpoint(tmp_path / "model")
     for k, v in model.state_dict().items():
         assert torch.equal(v, after[k])
+    # The export is served from the flow mean it was trained for: any seed, same chunk.
+    from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
+
+    a, b = (CosFlyVLAPolicy(tmp_path / "model", seed=s) for s in (0, 1))
+    assert a.flow_source == "mean" and CosFlyVLAPolicy(tmp_path / "model", flow_source="noise")
+    window = pool.worker.env._window()
+    assert np.array_equal(a.predict(window).chunk, b.predict(window).chunk)

@@ -11,7 +11,7 @@ import torch
 from cosfly_sim.limits import BOX_GRID
 
 from cosfly_policy.interface import Prediction, Window
-from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint
+from cosfly_policy.models.cosfly_vla.checkpoint import checkpoint_metadata, load_checkpoint
 from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
 from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
 from cosfly_policy.models.cosfly_vla.processing import process_window
@@ -31,7 +31,9 @@ class CosFlyVLAPolicy:
     think:       greedily generate a <think> block before the meta-query spans.
     flow_source: "noise" samples the chunk from x0 ~ N(0, I) (the paper's inference);
                  "mean" integrates from x0 = 0, the deterministic flow mean that RL
-                 (EG-FPO) optimises, so RL-tuned checkpoints are served as they were trained.
+                 (EG-FPO) optimises; None (default): what the checkpoint's metadata
+                 asks for (RL exports "mean", so RL-tuned checkpoints are served as they
+                 were trained), else "noise".
     num_threads: if set, ``torch.set_num_threads`` for this process. On a 2-core machine
                  shared with the simulator, 1 thread is much faster than 2: two OpenMP
                  threads competing with other busy processes stall at every barrier
@@ -50,8 +52,12 @@ class CosFlyVLAPolicy:
         max_think_tokens: int = 64,
         flow_steps: int | None = None,
         num_threads: int | None = None,
-        flow_source: str = "noise",
+        flow_source: str | None = None,
     ) -> None:
+        if flow_source is None:
+            flow_source = "noise"
+            if checkpoint is not None:
+                flow_source = checkpoint_metadata(checkpoint).get("flow_source", "noise")
         if flow_source not in ("noise", "mean"):
             raise ValueError(f"flow_source: expected 'noise' or 'mean', got {flow_source!r}")
         self.flow_source = flow_source
@@ -63,7 +69,7 @@ class CosFlyVLAPolicy:
         self.max_think_tokens = max_think_tokens
         if checkpoint is not None:
             self.model = load_checkpoint(checkpoint, expected=config, device=self.device)
-            log.info("cosfly-vla: loaded %s", checkpoint)
+            log.info("cosfly-vla: loaded %s (flow_source %s)", checkpoint, flow_source)
         else:
             with torch.random.fork_rng(devices=[]):  # leave the caller's RNG alone
                 torch.manual_seed(seed)

@@ -91,10 +91,11 @@ class VLAFactory:
         return VLAActor(policy, self.flow_steps or None)
 
     def export(self, actor, path, metadata: dict) -> None:
-        """A full cosfly-vla checkpoint (checkpoint.py) of the actor's current weights."""
+        """A full cosfly-vla checkpoint (checkpoint.py) of the actor's current weights,
+        marked to be served from the flow mean, the action RL optimised."""
         from cosfly_policy.models.cosfly_vla.checkpoint import save_checkpoint
 
-        save_checkpoint(actor.model, path, metadata)
+        save_checkpoint(actor.model, path, {**metadata, "flow_source": "mean"})
 
 
 class RolloutWorker:
