@@ -325,6 +325,9 @@ def fly(run: Run, args: argparse.Namespace, bar: tqdm, on_tick: Callable | None 
                 "mode": args.mode,
                 "realtime_factor": args.realtime_factor,
                 "exit_when_done": True,
+                # The tracker and the recorder on truth, status and image: an episode
+                # starts only once both are matched, so a loaded machine loses no frame.
+                "wait_for_subscribers": 2,
             }
         ),
         run.logs / f"bridge-{stamp}.log",
