@@ -4,7 +4,8 @@ Each ENTRY is ``LABEL=POLICY[,history=truth|predicted][,checkpoint=PATH][,seed=N
 every entry and suite it runs the benchmark runner (``scripts/benchmark``: the real bridge,
 tracker and recorder nodes, rosbag2 bags) into ``OUT/LABEL/SUITE/`` (resumable: scored
 episodes are skipped), then pools the per-suite reports under the entries' labels into
-``OUT/report.json`` and ``OUT/report.md`` (the paper's layout, bootstrap CIs per grade).
+``OUT/report.json`` and ``OUT/report.md`` (the paper's layout, bootstrap CIs per grade;
+``--name`` changes the file names, so several tables can share the recorded episodes).
 
 The same episode ids go to every entry, so the rows compare like with like.
 """
@@ -80,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-format", default="jpeg", choices=("raw", "jpeg"),
                    help="camera in the bags (default jpeg: ~10x smaller)")  # fmt: skip
     p.add_argument("--no-plots", action="store_true", help="skip the per-episode plots")
+    p.add_argument("--name", default="report",
+                   help="write OUT/NAME.json and OUT/NAME.md (default report), so several "
+                   "tables can share one OUT and its recorded episodes")  # fmt: skip
     p.add_argument("--report-only", action="store_true",
                    help="fly nothing; pool the reports already in OUT")  # fmt: skip
     return p
@@ -138,8 +142,8 @@ def main(argv: list[str] | None = None) -> int:
             if benchmark.main(argv) != 0:
                 failed.append(f"{entry.label} / {suite}")
     report = pooled_report(args.out, entries, suites)
-    write_json(report, args.out / "report.json")
-    (args.out / "report.md").write_text(markdown_tables(report))
+    write_json(report, args.out / f"{args.name}.json")
+    (args.out / f"{args.name}.md").write_text(markdown_tables(report))
     print(markdown_tables(report))
     for line in failed:
         print(f"cosfly-compare: {line}: the benchmark run reported a failure", file=sys.stderr)
