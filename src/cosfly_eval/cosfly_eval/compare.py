@@ -81,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-format", default="jpeg", choices=("raw", "jpeg"),
                    help="camera in the bags (default jpeg: ~10x smaller)")  # fmt: skip
     p.add_argument("--no-plots", action="store_true", help="skip the per-episode plots")
+    p.add_argument("--workers", type=int, default=1,
+                   help="node graphs per benchmark run (scripts/benchmark --workers)")  # fmt: skip
+    p.add_argument("--ray", default="off", help="scripts/benchmark --ray (off|local|ADDRESS)")
     p.add_argument("--name", default="report",
                    help="write OUT/NAME.json and OUT/NAME.md (default report), so several "
                    "tables can share one OUT and its recorded episodes")  # fmt: skip
@@ -133,7 +136,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[compare] {entry.label}: {suite}", flush=True)
             argv = ["--suite", suite, "--episode-ids", ids, "--policy", entry.policy,
                     "--history-source", entry.history, "--seeds", str(entry.seed),
-                    "--image-format", args.image_format,
+                    "--image-format", args.image_format, "--workers", str(args.workers),
+                    "--ray", args.ray,
                     "--out", str(args.out / entry.folder() / suite)]  # fmt: skip
             if entry.checkpoint:
                 argv += ["--checkpoint", entry.checkpoint]

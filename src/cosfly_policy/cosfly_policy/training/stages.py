@@ -120,9 +120,9 @@ class CoTConfig(StageConfig):
 class OpenVLAStyleStageConfig(HardConfig):
     """The OpenVLA-style baseline (policies/openvla_style.py) in one stage: from the CPT
     backbone, its token decoder, connectors, heads, queries and the top blocks train on the
-    natural + miner windows with the Stage-3 curriculum sampler."""
+    natural + miner windows with the Stage-3 curriculum sampler (the steps of sft-hard)."""
 
-    steps: int = 400
+    steps: int = 300
     lr: float = 1e-3
 
 
