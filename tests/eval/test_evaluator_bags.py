@@ -331,3 +331,27 @@ def test_live_core_with_one_topic_lagging_far_behind():
     ra, rb = (r for r, _ in scored)
     check_a(ra)
     assert (rb.episode_id, rb.valid, rb.atf, rb.frames) == ("seen-test-0002", True, 1, 12)
+
+
+def test_recordings_made_at_the_same_time_do_not_mix(tmp_path):
+    # scripts/benchmark --workers: two node graphs record at once, on the same clocks.
+    write_bag(tmp_path / "bags" / "worker-0" / "rec-a" / "seen-test-0001" / "seg-0000",
+              episode_messages(ep_a()))  # fmt: skip
+    write_bag(tmp_path / "bags" / "worker-1" / "rec-b" / "unseen-test-0002" / "seg-0000",
+              episode_messages(ep_b()))  # fmt: skip
+    ev = evaluate_bags([tmp_path / "bags"])
+    results = {r.episode_id: r for r in ev.results}
+    assert len(ev.results) == 2 and ev.errors == []
+    check_a(results["seen-test-0001"])
+    check_b(results["unseen-test-0002"])
+
+
+def test_an_episode_flown_again_is_reported_once_valid_recording_first(tmp_path):
+    # A resumed benchmark re-flies an episode whose first recording lost a frame.
+    lost = [m for m in episode_messages(ep_a()) if not (m[1] == TOPIC_TRUTH and m[2].frame == 7)]
+    write_bag(tmp_path / "rec-1" / "seen-test-0001" / "seg-0000", lost)
+    write_bag(tmp_path / "rec-2" / "seen-test-0001" / "seg-0000",
+              episode_messages(ep_a(), log_offset_s=100.0))  # fmt: skip
+    write_bag(tmp_path / "rec-3" / "seen-test-0001" / "seg-0000", lost)
+    (r,) = evaluate_bags([tmp_path]).results
+    check_a(r)

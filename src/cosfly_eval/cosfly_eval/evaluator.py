@@ -11,6 +11,7 @@ that cannot be scored become invalid results with a reason; the rest are still s
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import Counter
 from collections.abc import Sequence
@@ -37,6 +38,8 @@ from cosfly_eval.episodes import (
     record_from_msg,
 )
 from cosfly_eval.metrics import evaluate_series
+
+log = logging.getLogger(__name__)
 
 EXPECTED_TYPES = {
     TOPIC_STATUS: "cosfly_msgs/msg/EpisodeStatus",
@@ -209,11 +212,25 @@ def evaluate_bags(
         recordings.setdefault(bag.parent.parent, []).extend(recs)
         errors += errs
     evaluation = Evaluation()
-    for records in recordings.values():
+    kept: dict[str, tuple[int, Path]] = {}  # episode id -> (index in results, recording)
+    for folder, records in recordings.items():
         part = evaluate_records(records, run)
-        evaluation.results += part.results
-        evaluation.episodes += part.episodes
         evaluation.orphans.update(part.orphans)
+        for result, episode in zip(part.results, part.episodes, strict=True):
+            i, first = kept.get(result.episode_id, (None, folder))
+            if i is None or first == folder:  # one recording flying an id twice: two rows
+                kept[result.episode_id] = (len(evaluation.results), folder)
+                evaluation.results.append(result)
+                evaluation.episodes.append(episode)
+                continue
+            # Flown again in another recording (a resumed benchmark re-flies what was not
+            # scored): one row, the valid recording over an invalid one, else the later.
+            old = evaluation.results[i]
+            if result.valid or not old.valid:
+                evaluation.results[i], evaluation.episodes[i] = result, episode
+            log.info("%s: recorded more than once; kept the %s recording (now reading %s)",
+                     result.episode_id, "valid" if evaluation.results[i].valid else "last",
+                     folder)  # fmt: skip
     evaluation.errors = errors
     evaluation.bags = bags
     if not evaluation.results and bags and not errors:
