@@ -305,6 +305,9 @@ def fly(run: Run, args: argparse.Namespace, bar: tqdm, on_tick: Callable | None 
         "history_source": args.history_source,
         "seed": run.seed,
         "use_sim_time": True,
+        # The bridge renders on the same cores: one torch thread does not stall at
+        # OpenMP barriers (docs/benchmarks.md, policy latency under contention).
+        "threads": 1,
     }
     if args.checkpoint:
         tracker_params["checkpoint"] = args.checkpoint
