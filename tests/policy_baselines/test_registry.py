@@ -69,3 +69,19 @@ def test_bad_names_and_paths(tmp_path):
         make_policy("cosfly-vla", checkpoint=tmp_path / "absent")
     with pytest.raises(ValueError, match="fallback"):
         make_policy("cosfly-vla", fallback="maybe")
+
+
+@pytest.mark.parametrize("name", ["cosfly-vla", "openvla-style"])
+def test_the_shipped_checkpoints_load_by_default_and_answer(name):
+    path = registry.default_checkpoint(name)
+    if name == "openvla-style" and not (path / "config.json").is_file():
+        pytest.skip("no OpenVLA-style checkpoint in this checkout")
+    assert (path / "model.safetensors").stat().st_size < 20 * 2**20  # the repository limit
+    policy = make_policy(name)  # no checkpoint argument: the shipped one
+    first, second = policy.predict(a_window()), policy.predict(a_window())
+    assert first.is_finite() and first.chunk.shape == (8, 4)
+    if name == "cosfly-vla":  # trained weights, not a fresh init: differs from random
+        random = make_policy(name, checkpoint="random").predict(a_window())
+        assert not np.allclose(first.box, random.box)
+    else:  # greedy token decoding is deterministic
+        np.testing.assert_array_equal(first.chunk, second.chunk)
