@@ -74,8 +74,8 @@ class StageConfig:
     device: str = "cpu"
 
 
-# Step counts of the shipped default: 1,050 steps x 16 = 17k samples, ~40-70 min of the
-# 2-core machine at the 4-8 samples/s bench/train_speed.py measures (docs/benchmarks.md).
+# Step counts of the shipped default: 2,050 steps x 16 = 33k samples; with the data, ~1-1.5 h
+# of a 2-core machine (measured in docs/model-card.md).
 
 
 @dataclass
@@ -92,14 +92,16 @@ class WarmupConfig(StageConfig):
 
 @dataclass
 class NaturalConfig(StageConfig):
-    steps: int = 350
-    lr: float = 5e-4
+    steps: int = 900
+    lr: float = 1e-3
+    top_blocks: int = 4  # all TinyVL blocks, the analogue of LoRA on every layer
 
 
 @dataclass
 class HardConfig(StageConfig):
-    steps: int = 300
-    lr: float = 3e-4
+    steps: int = 700
+    lr: float = 5e-4
+    top_blocks: int = 4
     predicted_history_p: float = 0.2  # robust under history_source:=predicted too
     long_occ_quota: float = 0.15
     weights: dict[str, float] = field(default_factory=lambda: {
@@ -110,8 +112,9 @@ class HardConfig(StageConfig):
 
 @dataclass
 class CoTConfig(StageConfig):
-    steps: int = 100
+    steps: int = 150
     lr: float = 2e-4
+    top_blocks: int = 4
     lambda_lm: float = 0.1
     predicted_history_p: float = 0.2
 
@@ -124,6 +127,7 @@ class OpenVLAStyleStageConfig(HardConfig):
 
     steps: int = 300
     lr: float = 1e-3
+    top_blocks: int = 2
 
 
 STAGE_CONFIGS: dict[str, type[StageConfig]] = {

@@ -58,7 +58,7 @@ from cosfly_policy.training.stages import (
 
 log = logging.getLogger(__name__)
 
-RESUME_EXEMPT = {"device"}  # fields that may change between a run and its resume
+RESUME_EXEMPT = {"device", "out_dir"}  # may change between a run and its resume (a moved run)
 
 
 class ConfigMismatch(ValueError):
