@@ -1,12 +1,12 @@
-# EG-FPO from the shipped SFT checkpoint, sized for a 2-core machine (~10 min):
-# 6 iterations x 3 start conditions x (3 online + 1 expert anchor) trajectories of 60 frames,
+# EG-FPO from the shipped SFT checkpoint, sized for a 2-core machine (~5 min):
+# 4 iterations x 2 start conditions x (3 online + 1 expert anchor) trajectories of 60 frames,
 # rollouts on 2 local Ray workers. `cosfly-train rl --config config/rl_small.yaml`.
 init_checkpoint: ""        # the shipped default (src/cosfly_policy/.../checkpoints/default)
 suite: rl
 split: rl-train
 planned_frames: 60
-iterations: 6
-groups_per_iteration: 3
+iterations: 4
+groups_per_iteration: 2
 k: 3
 sigma: 0.1
 lr: 1.0e-4
