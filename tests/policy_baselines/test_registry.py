@@ -74,8 +74,6 @@ def test_bad_names_and_paths(tmp_path):
 @pytest.mark.parametrize("name", ["cosfly-vla", "openvla-style"])
 def test_the_shipped_checkpoints_load_by_default_and_answer(name):
     path = registry.default_checkpoint(name)
-    if name == "openvla-style" and not (path / "config.json").is_file():
-        pytest.skip("no OpenVLA-style checkpoint in this checkout")
     assert (path / "model.safetensors").stat().st_size < 20 * 2**20  # the repository limit
     policy = make_policy(name)  # no checkpoint argument: the shipped one
     first, second = policy.predict(a_window()), policy.predict(a_window())
