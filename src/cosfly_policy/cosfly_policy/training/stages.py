@@ -74,8 +74,9 @@ class StageConfig:
     device: str = "cpu"
 
 
-# Step counts of the shipped default: 2,050 steps x 16 = 33k samples; with the data, ~1-1.5 h
-# of a 2-core machine (measured in docs/model-card.md).
+# Step counts of the shipped default: 1,050 steps x 16 = 17k samples; with the data, ~47 min
+# of a 2-core machine (docs/model-card.md). Twice the SFT steps with every block adapted
+# flew worse in closed loop (the model card's "what we tried").
 
 
 @dataclass
@@ -92,16 +93,14 @@ class WarmupConfig(StageConfig):
 
 @dataclass
 class NaturalConfig(StageConfig):
-    steps: int = 900
-    lr: float = 1e-3
-    top_blocks: int = 4  # all TinyVL blocks, the analogue of LoRA on every layer
+    steps: int = 350
+    lr: float = 5e-4
 
 
 @dataclass
 class HardConfig(StageConfig):
-    steps: int = 700
-    lr: float = 5e-4
-    top_blocks: int = 4
+    steps: int = 300
+    lr: float = 3e-4
     predicted_history_p: float = 0.2  # robust under history_source:=predicted too
     long_occ_quota: float = 0.15
     weights: dict[str, float] = field(default_factory=lambda: {
@@ -112,9 +111,8 @@ class HardConfig(StageConfig):
 
 @dataclass
 class CoTConfig(StageConfig):
-    steps: int = 150
+    steps: int = 100
     lr: float = 2e-4
-    top_blocks: int = 4
     lambda_lm: float = 0.1
     predicted_history_p: float = 0.2
 
