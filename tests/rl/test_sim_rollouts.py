@@ -88,3 +88,22 @@ def test_one_group_in_the_simulator_trains_only_the_action_expert(spec, tmp_path
     assert a.flow_source == "mean" and CosFlyVLAPolicy(tmp_path / "model", flow_source="noise")
     window = pool.worker.env._window()
     assert np.array_equal(a.predict(window).chunk, b.predict(window).chunk)
+
+
+def test_shortened_suite_episodes_keep_their_stored_expert_path_prefix():
+    # RL shortens the shipped rl suite's episodes (planned_frames); their stored expert
+    # paths are planned for the full length and must be cut, not rejected.
+    from cosfly_policy.rl.egfpo import RewardConfig
+    from cosfly_policy.rl.rollout import RolloutTask, SimRolloutEnv
+    from cosfly_sim.suites import load_suite
+
+    spec = load_suite("rl").episodes[0]
+    assert spec.expert_path is not None and spec.planned_frames > 20
+    env = SimRolloutEnv(RewardConfig(), render=False, planned_frames=20)
+    try:
+        env.reset(RolloutTask(spec, 0, 0, 0, True, 0, 0.1))
+        assert env.spec.planned_frames == 20
+        np.testing.assert_array_equal(env.spec.expert_path, spec.expert_path[:20])
+        assert np.all(np.isfinite(env.expert_chunk()))
+    finally:
+        env.close()

@@ -191,9 +191,14 @@ class SimRolloutEnv:
 
     def reset(self, task: RolloutTask) -> Window:
         spec = task.spec
-        if self.planned_frames and spec.planned_frames != self.planned_frames:
-            spec = type(spec).from_dict({**spec.to_dict(), "planned_frames": self.planned_frames})
-            spec.expert_path = None  # the stored path belongs to the original length
+        n = self.planned_frames
+        if n and spec.planned_frames != n:
+            # The stored expert path is planned for the whole episode; its first n poses are
+            # the expert's flight over the shortened one (None: TrackingEnv replans).
+            path = spec.expert_path
+            short = path[:n] if path is not None and len(path) >= n else None
+            spec = type(spec).from_dict({**spec.to_dict(), "planned_frames": n,
+                                         "expert_path": short})  # fmt: skip
         self.spec = spec
         self.controller.reset()
         self.frames = list(self.env.reset(spec))
