@@ -26,7 +26,7 @@ def test_entries_parse_and_bad_ones_name_the_problem():
     assert e.folder() == "vla__pred_"
     assert Entry.parse("servo=servo").history == "truth"
     for bad, needle in (("servo", "LABEL=POLICY"), ("x=pid", "unknown policy 'pid'"),
-                        ("x=servo,history=maybe", "bad option 'history=maybe'")):  # fmt: skip
+                        ("x=servo,history=maybe", "bad option history='maybe'")):  # fmt: skip
         with pytest.raises(ValueError, match=needle):
             Entry.parse(bad)
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cosfly_eval import benchmark
+from cosfly_eval.entries import parse_suites, split_entry
 from cosfly_eval.report import build_report, load_results, markdown_tables, write_json
 
 EPILOG = """\
@@ -40,16 +41,9 @@ class Entry:
 
     @staticmethod
     def parse(text: str) -> Entry:
-        label, sep, spec = text.partition("=")
-        if not sep or not label.strip() or not spec:
-            raise ValueError(f"entry {text!r}: expected LABEL=POLICY[,key=value...]")
-        policy, *options = spec.split(",")
-        if policy not in benchmark.POLICIES:
-            raise ValueError(f"entry {text!r}: unknown policy {policy!r}; "
-                             f"known: {', '.join(benchmark.POLICIES)}")  # fmt: skip
-        entry = Entry(label.strip(), policy)
-        for option in options:
-            key, _, value = option.partition("=")
+        label, policy, options = split_entry(text, benchmark.POLICIES)
+        entry = Entry(label, policy)
+        for key, value in options:
             if key == "history" and value in ("truth", "predicted"):
                 entry.history = value
             elif key == "checkpoint" and value:
@@ -57,7 +51,7 @@ class Entry:
             elif key == "seed" and value.lstrip("-").isdigit():
                 entry.seed = int(value)
             else:
-                raise ValueError(f"entry {text!r}: bad option {option!r} (history=truth|"
+                raise ValueError(f"entry {text!r}: bad option {key}={value!r} (history=truth|"
                                  "predicted, checkpoint=PATH, seed=N)")  # fmt: skip
         return entry
 
@@ -92,17 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _suites(items: list[str]) -> dict[str, str]:
-    suites = {}
-    for item in items:
-        name, sep, ids = item.partition("=")
-        if not sep or not ids:
-            raise ValueError(f"--suite {item!r}: expected SUITE=ID,ID,...")
-        suites[name] = ids
-    return suites
-
-
-def pooled_report(out: Path, entries: list[Entry], suites: dict[str, str]) -> dict:
+def pooled_report(out: Path, entries: list[Entry], suites: dict[str, list[str]]) -> dict:
     """Every entry's per-suite results relabelled with the entry's label, in entry order."""
     results, errors = [], []
     for entry in entries:
@@ -123,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         entries = [Entry.parse(e) for e in args.entries]
-        suites = _suites(args.suite)
+        suites = parse_suites(args.suite)
     except ValueError as exc:
         print(f"cosfly-compare: error: {exc}", file=sys.stderr)
         return 2
@@ -134,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     for entry in entries if not args.report_only else []:
         for suite, ids in suites.items():
             print(f"[compare] {entry.label}: {suite}", flush=True)
-            argv = ["--suite", suite, "--episode-ids", ids, "--policy", entry.policy,
+            argv = ["--suite", suite, "--episode-ids", ",".join(ids), "--policy", entry.policy,
                     "--history-source", entry.history, "--seeds", str(entry.seed),
                     "--image-format", args.image_format, "--workers", str(args.workers),
                     "--ray", args.ray,

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from cosfly_eval.entries import parse_suites, split_entry
 from cosfly_eval.openloop import OpenLoopSample, evaluate_policy, openloop_table
 
 LEARNED = ("cosfly-vla", "openvla-style")
@@ -32,22 +33,15 @@ class Entry:
 
     @staticmethod
     def parse(text: str) -> Entry:
-        label, sep, spec = text.partition("=")
-        if not sep or not label.strip() or not spec:
-            raise ValueError(f"entry {text!r}: expected LABEL=POLICY[,key=value...]")
-        policy, *options = spec.split(",")
-        if policy not in POLICIES:
-            raise ValueError(f"entry {text!r}: unknown policy {policy!r}; "
-                             f"known: {', '.join(POLICIES)}")  # fmt: skip
-        entry = Entry(label.strip(), policy)
-        for option in options:
-            key, _, value = option.partition("=")
+        label, policy, options = split_entry(text, POLICIES)
+        entry = Entry(label, policy)
+        for key, value in options:
             if key == "checkpoint" and value and policy in LEARNED:
                 entry.options["checkpoint"] = value
             elif key == "think" and value in ("0", "1") and policy == "cosfly-vla":
                 entry.options["think"] = value == "1"
             else:
-                raise ValueError(f"entry {text!r}: bad option {option!r} (checkpoint=PATH "
+                raise ValueError(f"entry {text!r}: bad option {key}={value!r} (checkpoint=PATH "
                                  "for learned policies, think=0|1 for cosfly-vla)")  # fmt: skip
         return entry
 
@@ -107,12 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     try:
         entries = [Entry.parse(e) for e in args.entries]
-        suites = {}
-        for item in args.suite:
-            name, sep, ids = item.partition("=")
-            if not sep or not ids:
-                raise ValueError(f"--suite {item!r}: expected SUITE=ID,ID,...")
-            suites[name] = [i for i in ids.split(",") if i]
+        suites = parse_suites(args.suite)
         import torch
 
         torch.set_num_threads(max(1, args.threads))
