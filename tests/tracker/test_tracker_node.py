@@ -10,7 +10,9 @@ import subprocess
 import pytest
 from tracker_ros_helpers import PROMPT, FakeSim, assert_finite_output, assert_hold, stamp_ns
 
-FAST = {"grace_s": 0.3, "input_timeout_s": 2.0}
+# grace_s: how long a step may wait for its late inputs; 0.3 s held step 0 once on a
+# loaded 2-core machine, so leave room (the missing-frame case still holds after it).
+FAST = {"grace_s": 1.0, "input_timeout_s": 3.0}
 
 
 def _expect_step(sim: FakeSim, k: int) -> tuple:
