@@ -20,7 +20,9 @@ def shipped_policy() -> tuple[str, str]:
 
     path = default_checkpoint("cosfly-vla")
     if (path / "config.json").is_file():
-        return "cosfly-vla", f"the shipped CosFly-VLA checkpoint ({path.name})"
+        return "cosfly-vla", (
+            "the shipped CosFly-VLA checkpoint; what it can and cannot do yet: docs/model-card.md"
+        )
     return (
         "expert",
         "no trained CosFly-VLA checkpoint is shipped yet, so the privileged expert flies",
