@@ -7,9 +7,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from cosfly_eval.episodes import ABORTED, COLLISION, TOPIC_PATH, TOPIC_STATUS, TOPIC_TRUTH
+from cosfly_eval.episodes import ABORTED, COLLISION
 from cosfly_eval.evaluator import evaluate_bags
 from cosfly_eval.synth_bag import SynthEpisode, episode_messages, write_bag
+from cosfly_sim.topics import TOPIC_PATH, TOPIC_STATUS, TOPIC_TRUTH
 
 F = 20
 

@@ -9,14 +9,14 @@ are skipped, so an interrupted run resumes where it stopped.
     DIR/seed-<s>/bags/     recorder output (one folder of segments per episode)
     DIR/seed-<s>/logs/     each node's log
     (with --workers N: bags/worker-<i>/ and logs/worker-<i>/, one node graph per worker)
+    DIR/report.json        DESIGN.md's report schema, pooled over seeds
+    DIR/report.csv, DIR/report.md, DIR/plots/
 
 ``--workers N`` splits each seed's episodes over N node graphs running at once, each on its
 own DDS domain: as threads of this process by default, or as Ray tasks with ``--ray local``
 (``ray.init(num_cpus=N)``) or ``--ray ADDRESS`` (an existing cluster; every node needs this
-workspace at the same path). A worker that fails loses only its own episodes, which the
-report lists as missing and a rerun flies again.
-    DIR/report.json        DESIGN.md's report schema, pooled over seeds
-    DIR/report.csv, DIR/report.md, DIR/plots/
+workspace at the same path). A worker that fails loses only its own episodes, which a rerun
+flies again.
 """
 
 from __future__ import annotations
@@ -56,11 +56,11 @@ class Run:
 
     @property
     def bags(self) -> Path:
-        return self.root / "bags" / self.shard if self.shard else self.root / "bags"
+        return self.root / "bags" / self.shard  # Path / "" is the path itself
 
     @property
     def logs(self) -> Path:
-        return self.root / "logs" / self.shard if self.shard else self.root / "logs"
+        return self.root / "logs" / self.shard
 
     def shards(self, workers: int) -> list[Run]:
         """This run's episodes dealt round-robin over ``workers`` runs on distinct domains."""
@@ -277,8 +277,9 @@ class StatusWatcher:
         self.thread.join(timeout=2)
 
 
-def fly(run: Run, args: argparse.Namespace, bar: tqdm, on_tick: Callable | None = None) -> None:
-    """Fly ``run.episode_ids`` through the bridge, tracker and recorder processes.
+def fly(run: Run, args: argparse.Namespace, bar: tqdm, on_tick: Callable | None = None) -> int:
+    """Fly ``run.episode_ids`` through the bridge, tracker and recorder processes; returns
+    how many of them finished.
 
     ``on_tick(processes, finished)``, if given, is called twice a second with the node
     processes by name and the ids of the episodes finished so far (the soak benchmark
@@ -359,7 +360,7 @@ def fly(run: Run, args: argparse.Namespace, bar: tqdm, on_tick: Callable | None 
                     tqdm.write(
                         f"[benchmark] the {name} exited early (code {proc.returncode}); see {run.logs}"
                     )
-                    return
+                    return len(set(watcher.finished) & set(run.episode_ids))
         if bridge.poll() is None:
             tqdm.write(
                 f"[benchmark] timed out after {args.episode_timeout:.0f} s per episode; stopping"
@@ -373,21 +374,12 @@ def fly(run: Run, args: argparse.Namespace, bar: tqdm, on_tick: Callable | None 
         watcher.close()
         finished = len(set(watcher.finished) & set(run.episode_ids))
         bar.update(max(0, finished - done_before))
-
-
-class _Counter:
-    """A stand-in progress bar for a remote worker (its bar cannot reach the driver)."""
-
-    def update(self, n: int = 1) -> None:
-        pass
-
-    def set_postfix_str(self, text: str) -> None:
-        pass
+    return finished
 
 
 def _fly_remote(run: Run, args: argparse.Namespace) -> int:
-    fly(run, args, _Counter())
-    return len(recorded_episodes(run.bags) & set(run.episode_ids))
+    """A Ray task: its progress bar cannot reach the driver, so it reports a count."""
+    return fly(run, args, tqdm(disable=True))
 
 
 def fly_shards(shards: Sequence[Run], args: argparse.Namespace, bar: tqdm) -> None:
@@ -481,10 +473,11 @@ def main(argv: list[str] | None = None) -> int:
                 f"[benchmark] seed {run.seed}: {len(done & set(episode_ids))} episode(s) already recorded, skipped"
             )
         total += len(run.episode_ids)
+    workers = f", {args.workers} worker(s)" if args.workers > 1 or args.ray != "off" else ""
+    if args.ray != "off":
+        workers += f" on Ray ({args.ray})"
     print(
-        f"[benchmark] {args.policy} on {args.suite}: {len(episode_ids)} episode(s) x {len(runs)} seed(s), mode {args.mode}"
-        + (f", {args.workers} workers" + (f" on Ray ({args.ray})" if args.ray != "off" else ""))
-        * (args.workers > 1 or args.ray != "off")
+        f"[benchmark] {args.policy} on {args.suite}: {len(episode_ids)} episode(s) x {len(runs)} seed(s), mode {args.mode}{workers}"
     )
     with tqdm(total=total, unit="episode", desc="benchmark") as bar:
         for run in runs:

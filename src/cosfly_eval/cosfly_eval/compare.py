@@ -131,8 +131,9 @@ def main(argv: list[str] | None = None) -> int:
                 failed.append(f"{entry.label} / {suite}")
     report = pooled_report(args.out, entries, suites)
     write_json(report, args.out / f"{args.name}.json")
-    (args.out / f"{args.name}.md").write_text(markdown_tables(report))
-    print(markdown_tables(report))
+    table = markdown_tables(report)
+    (args.out / f"{args.name}.md").write_text(table)
+    print(table)
     for line in failed:
         print(f"cosfly-compare: {line}: the benchmark run reported a failure", file=sys.stderr)
     return 1 if failed else 0

@@ -33,8 +33,7 @@ from typing import Any
 import numpy as np
 from cosfly_sim.conventions import quaternion_to_yaw, stamp_to_ns
 from cosfly_sim.limits import FRAME_DT, FRAMES_PER_STEP, STEP_DT
-from cosfly_sim.topics import (  # noqa: F401  (the evaluator's topics, re-exported)
-    TOPIC_IMAGE,
+from cosfly_sim.topics import (
     TOPIC_OUTPUT,
     TOPIC_PATH,
     TOPIC_POSE,

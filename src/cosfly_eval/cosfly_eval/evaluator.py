@@ -20,18 +20,20 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
-
-from cosfly_eval.bag_io import BagError, find_bags, find_unclosed, iter_messages
-from cosfly_eval.episodes import (
-    COLLISION,
-    EVAL_TOPICS,
+from cosfly_sim.topics import (
     TOPIC_IMAGE,
     TOPIC_OUTPUT,
     TOPIC_PATH,
     TOPIC_POSE,
     TOPIC_STATUS,
     TOPIC_TRUTH,
+)
+from tqdm import tqdm
+
+from cosfly_eval.bag_io import BagError, find_bags, find_unclosed, iter_messages
+from cosfly_eval.episodes import (
+    COLLISION,
+    EVAL_TOPICS,
     Episode,
     Record,
     assemble,

@@ -20,14 +20,20 @@ import sys
 import time
 
 import rclpy
-from cosfly_sim.topics import TOPIC_EVAL
+from cosfly_sim.topics import (
+    TOPIC_EVAL,
+    TOPIC_OUTPUT,
+    TOPIC_PATH,
+    TOPIC_POSE,
+    TOPIC_STATUS,
+    TOPIC_TRUTH,
+)
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 
-from cosfly_eval.episodes import TOPIC_OUTPUT, TOPIC_PATH, TOPIC_POSE, TOPIC_STATUS, TOPIC_TRUTH
 from cosfly_eval.evaluator import LiveEvaluator, metrics_line
 from cosfly_msgs.msg import EpisodeStatus, TargetTruth, TrackerOutput
 

@@ -72,17 +72,20 @@ def collect_samples(suites: dict[str, list[str]], progress: bool = True) -> list
 
     from cosfly_eval.openloop import expert_rollout_samples
 
+    specs = {}  # checked before the simulator starts
+    for name, ids in suites.items():
+        suite = {e.episode_id: e for e in load_suite(name).episodes}
+        missing = [i for i in ids if i not in suite]
+        if missing:
+            raise ValueError(f"--suite {name}: unknown episode id(s) {', '.join(missing)}")
+        specs[name] = [suite[i] for i in ids]
     samples: list[OpenLoopSample] = []
     env = TrackingEnv(render=True)
     try:
-        for name, ids in suites.items():
-            suite = {e.episode_id: e for e in load_suite(name).episodes}
-            missing = [i for i in ids if i not in suite]
-            if missing:
-                raise ValueError(f"--suite {name}: unknown episode id(s) {', '.join(missing)}")
-            for episode_id in tqdm(ids, desc=f"expert rollouts {name}", unit="ep",
-                                   disable=not progress):  # fmt: skip
-                samples += expert_rollout_samples(env, suite[episode_id], split=name)
+        for name, episodes in specs.items():
+            for spec in tqdm(episodes, desc=f"expert rollouts {name}", unit="ep",
+                             disable=not progress):  # fmt: skip
+                samples += expert_rollout_samples(env, spec, split=name)
     finally:
         env.close()
     return samples

@@ -17,6 +17,14 @@ from typing import Any
 
 import numpy as np
 from cosfly_sim.limits import FRAME_DT, FRAMES_PER_STEP, IMAGE_HEIGHT, IMAGE_WIDTH
+from cosfly_sim.topics import (
+    TOPIC_IMAGE,
+    TOPIC_OUTPUT,
+    TOPIC_PATH,
+    TOPIC_POSE,
+    TOPIC_STATUS,
+    TOPIC_TRUTH,
+)
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from cosfly_eval.bag_io import ROSBAG2_VERSION, contract_typestore
@@ -24,12 +32,6 @@ from cosfly_eval.episodes import (
     COLLISION,
     DONE,
     RUNNING,
-    TOPIC_IMAGE,
-    TOPIC_OUTPUT,
-    TOPIC_PATH,
-    TOPIC_POSE,
-    TOPIC_STATUS,
-    TOPIC_TRUTH,
 )
 from cosfly_eval.metrics import steps_touched
 

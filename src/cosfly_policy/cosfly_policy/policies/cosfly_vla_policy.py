@@ -11,7 +11,7 @@ import torch
 from cosfly_sim.limits import BOX_GRID
 
 from cosfly_policy.interface import Prediction, Window
-from cosfly_policy.models.cosfly_vla.checkpoint import checkpoint_metadata, load_checkpoint
+from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint
 from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
 from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
 from cosfly_policy.models.cosfly_vla.processing import process_window
@@ -54,13 +54,8 @@ class CosFlyVLAPolicy:
         num_threads: int | None = None,
         flow_source: str | None = None,
     ) -> None:
-        if flow_source is None:
-            flow_source = "noise"
-            if checkpoint is not None:
-                flow_source = checkpoint_metadata(checkpoint).get("flow_source", "noise")
-        if flow_source not in ("noise", "mean"):
+        if flow_source not in (None, "noise", "mean"):
             raise ValueError(f"flow_source: expected 'noise' or 'mean', got {flow_source!r}")
-        self.flow_source = flow_source
         if num_threads is not None:
             torch.set_num_threads(num_threads)
         self.device = torch.device(device)
@@ -69,13 +64,15 @@ class CosFlyVLAPolicy:
         self.max_think_tokens = max_think_tokens
         if checkpoint is not None:
             self.model = load_checkpoint(checkpoint, expected=config, device=self.device)
-            log.info("cosfly-vla: loaded %s (flow_source %s)", checkpoint, flow_source)
         else:
             with torch.random.fork_rng(devices=[]):  # leave the caller's RNG alone
                 torch.manual_seed(seed)
                 self.model = CosFlyVLA(config or CosFlyVLAConfig()).to(self.device)
             log.info("cosfly-vla: random init (seed %d), no checkpoint", seed)
         self.model.eval()
+        self.flow_source = flow_source or self.model.metadata.get("flow_source", "noise")
+        if checkpoint is not None:
+            log.info("cosfly-vla: loaded %s (flow_source %s)", checkpoint, self.flow_source)
         self.flow_steps = flow_steps or self.model.config.action_expert.flow_steps
         self.generator = torch.Generator(self.device)
         self.reset()

@@ -36,8 +36,8 @@ class DataConfig:
     """``cosfly-train data``: expert rollouts -> trajectories, samples, statistics."""
 
     suite: str = "train"  # a suite name or a suite JSON file (cosfly_sim.suites.load_suite)
-    episodes: int = 48  # N evenly spaced episodes of the suite (0: all); 48 keep
-    # `cosfly-train all` within ~1.5 h on a 2-core machine (docs/model-card.md)
+    episodes: int = 48  # N evenly spaced episodes of the suite (0: all); with 48,
+    # `cosfly-train all` took 47 min on a 2-core machine (docs/model-card.md)
     planned_frames: int = 0  # override the episodes' length (0: keep)
     workers: int = 2  # rollout processes, one TrackingEnv each
     data_dir: str = "data"
@@ -125,7 +125,6 @@ class OpenVLAStyleStageConfig(HardConfig):
 
     steps: int = 300
     lr: float = 1e-3
-    top_blocks: int = 2
 
 
 STAGE_CONFIGS: dict[str, type[StageConfig]] = {
@@ -149,10 +148,15 @@ def model_config(cfg: StageConfig) -> CosFlyVLAConfig:
     return config
 
 
+def vla_config(model) -> CosFlyVLAConfig:
+    """The CosFly-VLA config of a CosFly-VLA or OpenVLA-style model (the latter wraps one)."""
+    return getattr(model.config, "vla", model.config)
+
+
 def set_trainable(model, stage: str, cfg: StageConfig) -> list[str]:
     """Freeze everything, then unfreeze what ``stage`` trains (module docstring); returns
     the trainable parameter names."""
-    config = getattr(model.config, "vla", model.config)  # OpenVLAStyleConfig wraps one
+    config = vla_config(model)
     qwen = config.backbone.kind == "qwen3_5"
     backbone = model.backbone
     adapted = ("sft-natural", "sft-hard", "cot", "openvla-style")

@@ -36,7 +36,7 @@ from cosfly_policy.models.cosfly_vla.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig, config_differences
+from cosfly_policy.models.cosfly_vla.configuration import config_differences
 from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
 from cosfly_policy.policies.openvla_style import (
     OpenVLAStyle,
@@ -54,6 +54,7 @@ from cosfly_policy.training.stages import (
     config_to_dict,
     model_config,
     set_trainable,
+    vla_config,
 )
 
 log = logging.getLogger(__name__)
@@ -125,10 +126,6 @@ def _new_model(stage: str, cfg: StageConfig):
     return CosFlyVLA(config)
 
 
-def _vla_config(model) -> CosFlyVLAConfig:
-    return getattr(model.config, "vla", model.config)  # OpenVLAStyleConfig wraps one
-
-
 def _load_stage_checkpoint(stage: str, path: Path):
     return load_openvla_checkpoint(path) if stage == "openvla-style" else load_checkpoint(path)
 
@@ -144,7 +141,7 @@ def _initial_model(stage: str, cfg: StageConfig, out: Path):
     """A fresh model (seeded), loaded from the init checkpoint where there is one. The CPT
     checkpoint contributes only its backbone (its heads never trained)."""
     model = _new_model(stage, cfg)
-    config = _vla_config(model)
+    config = vla_config(model)
     init = cfg.init or (
         str(stage_dir(cfg, PREVIOUS[stage]) / "checkpoint") if stage in PREVIOUS else ""
     )
@@ -253,7 +250,7 @@ def run_stage(stage: str, cfg: StageConfig, progress: bool = True) -> Path:
         model = _load_stage_checkpoint(stage, out / "checkpoint")
     else:
         model = _initial_model(stage, cfg, out)
-    config = _vla_config(model)
+    config = vla_config(model)
     config.loss.lm = cfg.lambda_lm
     trainable = set_trainable(model, stage, cfg)
     model.to(device).train()

@@ -104,11 +104,6 @@ def read_checkpoint_doc(path: str | Path, fmt: str = FORMAT) -> tuple[Path, dict
     return path, doc
 
 
-def checkpoint_metadata(path: str | Path) -> dict[str, Any]:
-    """The free-form metadata of a CosFly-VLA checkpoint (stage, step, serving hints)."""
-    return dict(read_checkpoint_doc(path)[1].get("metadata") or {})
-
-
 def check_config(path: Path, stored: dict[str, Any], expected: dict[str, Any] | None) -> None:
     """Fail naming every field where the stored config differs from the expected one."""
     if expected is None:
@@ -190,4 +185,5 @@ def load_checkpoint(
     model = CosFlyVLA(config)
     model.load_state_dict(read_weights(path, model.state_dict()))
     model.normaliser = ActionNormaliser.from_dict(doc["normaliser"])
+    model.metadata = dict(doc.get("metadata") or {})  # stage, step, serving hints
     return model.to(device)

@@ -58,6 +58,7 @@ class CosFlyVLA(nn.Module):
         self.box_head = BoxHead(dc, config.heads.hidden_size)
         self.vis_head = VisibilityHead(dc, config.heads.hidden_size)
         self.normaliser = ActionNormaliser(config.scales.as_tuple())
+        self.metadata: dict = {}  # a loaded checkpoint's free-form metadata (checkpoint.py)
 
     @property
     def device(self) -> torch.device:
