@@ -14,7 +14,8 @@ from cosfly_policy.interface import Prediction, Window
 from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint
 from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
 from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
-from cosfly_policy.models.cosfly_vla.processing import process_window
+from cosfly_policy.models.cosfly_vla.processing import PriorInputs, chunk_to_wire, process_window
+from cosfly_policy.policies.pursuit import PursuitPrior
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +76,9 @@ class CosFlyVLAPolicy:
             log.info("cosfly-vla: loaded %s (flow_source %s)", checkpoint, self.flow_source)
         self.flow_steps = flow_steps or self.model.config.action_expert.flow_steps
         self.generator = torch.Generator(self.device)
+        proc = self.model.config.processing
+        uses_prior = proc.prior == "pursuit" or proc.target_features
+        self.prior = PursuitPrior() if uses_prior else None
         self.reset()
 
     @property
@@ -86,12 +90,29 @@ class CosFlyVLAPolicy:
 
     def reset(self) -> None:
         self.generator.manual_seed(self.seed)
+        if self.prior is not None:
+            self.prior.reset()
+
+    def prior_inputs(self, window: Window) -> PriorInputs | None:
+        """Advance the prior's track with this window; what the model reads of it."""
+        if self.prior is None:
+            return None
+        self.prior.update(window)
+        est = self.prior.target_estimate(window.stamp)
+        if est is None:
+            return PriorInputs.empty()
+        if self.config.processing.prior == "pursuit":
+            chunk = self.prior.chunk(window).astype(np.float64)
+        else:
+            chunk = np.zeros((self.config.action_expert.horizon, 4))
+        return PriorInputs(chunk, est[0], est[1], float(est[2]), True)
 
     def predict(self, window: Window) -> Prediction:
         """Raises ValueError on a malformed window (callers hold); a non-finite model answer
         becomes a hold here."""
         start = time.perf_counter()
-        inputs = process_window(window, self.config.processing, self.config.scales)
+        prior = self.prior_inputs(window)
+        inputs = process_window(window, self.config.processing, self.config.scales, prior)
         x0 = None
         if self.flow_source == "mean":
             cfg = self.config.action_expert
@@ -104,13 +125,16 @@ class CosFlyVLAPolicy:
             think=self.think,
             max_think_tokens=self.max_think_tokens,
         )
-        extra: dict = {"model_ms": (time.perf_counter() - start) * 1000.0}
+        extra: dict = {"model_ms": (time.perf_counter() - start) * 1000.0, "prior": prior}
         if out.think_ids is not None:
             extra["think"] = self.model.backbone.decode(out.think_ids[0])
         pred = Prediction(
             box=(out.box[0].cpu().numpy() * BOX_GRID).astype(np.float32),
             visibility=float(out.visibility[0]),
-            chunk=self.model.normaliser.to_wire(out.chunk[0]),
+            chunk=chunk_to_wire(
+                out.chunk[0], window.poses[-1], self.config.processing, prior,
+                self.model.normaliser,
+            ),  # fmt: skip
             extra=extra,
         )
         if not pred.is_finite():

@@ -64,6 +64,15 @@ class ProcessingConfig:
     frames: int = HISTORY_FRAMES
     frame_size: tuple[int, int] = (90, 160)  # 640x360 downscaled 4x by area averaging
     crop_size: int = 96  # full-resolution square crop of the current frame around the last box
+    # Egocentric: state rows and the action chunk in the UAV's current heading frame
+    # (processing.py converts; the wire stays map-frame ENU). False: map-frame (v1).
+    egocentric: bool = False
+    # Target features: the back-projected target (position and velocity relative to the
+    # UAV, seconds since seen) as extra columns of the current state row.
+    target_features: bool = False
+    # Action prior: "pursuit" makes the flow expert predict a residual over the trail
+    # pursuit chunk (policies/pursuit.py); "none" predicts the chunk itself.
+    prior: str = "none"
 
 
 @dataclass

@@ -38,7 +38,55 @@ STATE_FEATURES = (
     "rel_dx", "rel_dy", "rel_dz", "rel_dyaw", "sin_yaw", "cos_yaw", "altitude",
     "box_x1", "box_y1", "box_x2", "box_y2", "box_known", "visible", "is_current",
 )  # fmt: skip
+TARGET_FEATURES = ("tgt_x", "tgt_y", "tgt_vx", "tgt_vy", "tgt_hidden", "tgt_seen")
 ALTITUDE_SCALE_M = 30.0
+TARGET_RANGE_SCALE_M = 30.0
+TARGET_SPEED_SCALE = 2.0  # m/s
+HIDDEN_SCALE_S = 10.0
+
+
+def num_state_features(cfg: ProcessingConfig) -> int:
+    return len(STATE_FEATURES) + (len(TARGET_FEATURES) if cfg.target_features else 0)
+
+
+def rotate_xy(xy: np.ndarray, angle: float) -> np.ndarray:
+    """(..., 2) vectors rotated by ``angle`` rad (counter-clockwise)."""
+    c, s = math.cos(angle), math.sin(angle)
+    xy = np.asarray(xy, np.float64)
+    return np.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], -1)
+
+
+def chunk_to_heading_frame(chunk: np.ndarray, yaw: float) -> np.ndarray:
+    """(..., 4) map-frame deltas -> the frame of heading ``yaw`` (x forward, y left)."""
+    out = np.array(chunk, np.float64, copy=True)
+    out[..., :2] = rotate_xy(out[..., :2], -yaw)
+    return out
+
+
+def chunk_to_map_frame(chunk: np.ndarray, yaw: float) -> np.ndarray:
+    """Inverse of ``chunk_to_heading_frame``."""
+    out = np.array(chunk, np.float64, copy=True)
+    out[..., :2] = rotate_xy(out[..., :2], yaw)
+    return out
+
+
+@dataclass
+class PriorInputs:
+    """What the action prior contributes to one decision (wire units, map frame).
+
+    chunk: (H_a, 4) the prior's chunk (zeros if ``prior`` is "none" or nothing was seen);
+    target: (2,) estimated target xy; velocity: (2,) m/s; hidden_s: seconds since seen;
+    seen: whether the target was ever seen (else the other fields are zeros)."""
+
+    chunk: np.ndarray
+    target: np.ndarray
+    velocity: np.ndarray
+    hidden_s: float
+    seen: bool
+
+    @staticmethod
+    def empty(horizon: int = 8) -> PriorInputs:
+        return PriorInputs(np.zeros((horizon, 4)), np.zeros(2), np.zeros(2), 0.0, False)
 
 
 def yaw_to_model(yaw_rad: np.ndarray | torch.Tensor | float):
@@ -141,25 +189,76 @@ def frames_to_model(frames: np.ndarray, cfg: ProcessingConfig) -> torch.Tensor:
     return x.mul_(1.0 / 255.0)
 
 
-def state_features(window: Window, scales: ActionScales) -> np.ndarray:
-    """(K, len(STATE_FEATURES)) float32 normalised state rows (module docstring)."""
+def state_features(
+    window: Window,
+    scales: ActionScales,
+    cfg: ProcessingConfig | None = None,
+    prior: PriorInputs | None = None,
+) -> np.ndarray:
+    """(K, num_state_features(cfg)) float32 normalised state rows (module docstring).
+
+    Egocentric (``cfg.egocentric``): the relative positions are rotated into the current
+    heading frame, and sin/cos are of each frame's heading relative to the current one.
+    Target features go on the current row only."""
+    cfg = cfg or ProcessingConfig()
     poses = np.asarray(window.poses, np.float64)
     k = poses.shape[0]
     current = poses[-1]
-    rows = np.zeros((k, len(STATE_FEATURES)), np.float64)
-    rows[:, 0] = (poses[:, 0] - current[0]) / scales.dx
-    rows[:, 1] = (poses[:, 1] - current[1]) / scales.dy
+    rows = np.zeros((k, num_state_features(cfg)), np.float64)
+    rel = poses[:, :2] - current[:2]
+    heading = poses[:, 3]
+    if cfg.egocentric:
+        rel = rotate_xy(rel, -float(current[3]))
+        heading = heading - current[3]
+    rows[:, 0] = rel[:, 0] / scales.dx
+    rows[:, 1] = rel[:, 1] / scales.dy
     rows[:, 2] = (poses[:, 2] - current[2]) / scales.dz
     rows[:, 3] = _wrap_deg(yaw_to_model(poses[:, 3] - current[3])) / scales.dyaw_deg
-    rows[:, 4] = np.sin(poses[:, 3])
-    rows[:, 5] = np.cos(poses[:, 3])
+    rows[:, 4] = np.sin(heading)
+    rows[:, 5] = np.cos(heading)
     rows[:, 6] = poses[:, 2] / ALTITUDE_SCALE_M
     boxes = np.asarray(window.boxes, np.float64)
     rows[:-1, 7:11] = boxes / BOX_GRID
     rows[:-1, 11] = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
     rows[:-1, 12] = np.asarray(window.visible, bool)
     rows[-1, 13] = 1.0
+    if cfg.target_features and prior is not None and prior.seen:
+        rel_t, vel = prior.target - current[:2], prior.velocity
+        if cfg.egocentric:
+            rel_t, vel = rotate_xy(rel_t, -float(current[3])), rotate_xy(vel, -float(current[3]))
+        n = len(STATE_FEATURES)
+        rows[-1, n : n + 2] = rel_t / TARGET_RANGE_SCALE_M
+        rows[-1, n + 2 : n + 4] = vel / TARGET_SPEED_SCALE
+        rows[-1, n + 4] = min(prior.hidden_s, 3 * HIDDEN_SCALE_S) / HIDDEN_SCALE_S
+        rows[-1, n + 5] = 1.0
     return rows.astype(np.float32)
+
+
+def chunk_to_model(
+    chunk: np.ndarray, window_pose: np.ndarray, cfg: ProcessingConfig,
+    prior: PriorInputs | None, normaliser: ActionNormaliser,
+) -> torch.Tensor:
+    """(H_a, 4) wire chunk (map frame) -> the normalised tensor the flow expert predicts:
+    the residual over the prior (if any), in the heading frame (if egocentric)."""
+    chunk = np.asarray(chunk, np.float64)
+    if cfg.prior != "none" and prior is not None:
+        chunk = chunk - prior.chunk
+    if cfg.egocentric:
+        chunk = chunk_to_heading_frame(chunk, float(window_pose[3]))
+    return normaliser.to_model(chunk)
+
+
+def chunk_to_wire(
+    model_chunk: torch.Tensor, window_pose: np.ndarray, cfg: ProcessingConfig,
+    prior: PriorInputs | None, normaliser: ActionNormaliser,
+) -> np.ndarray:
+    """Inverse of ``chunk_to_model``: (H_a, 4) float32 map-frame wire chunk."""
+    chunk = normaliser.to_wire(model_chunk).astype(np.float64)
+    if cfg.egocentric:
+        chunk = chunk_to_map_frame(chunk, float(window_pose[3]))
+    if cfg.prior != "none" and prior is not None:
+        chunk = chunk + prior.chunk
+    return chunk.astype(np.float32)
 
 
 def state_text(window: Window) -> str:
@@ -180,7 +279,10 @@ def state_text(window: Window) -> str:
 
 
 def process_window(
-    window: Window, cfg: ProcessingConfig, scales: ActionScales | None = None
+    window: Window,
+    cfg: ProcessingConfig,
+    scales: ActionScales | None = None,
+    prior: PriorInputs | None = None,
 ) -> ModelInputs:
     """One ``interface.Window`` (wire units) -> a batch-of-one ``ModelInputs``.
 
@@ -201,7 +303,7 @@ def process_window(
         frames=frames.unsqueeze(0),
         crop=crop.unsqueeze(0),
         crop_box=crop_box.unsqueeze(0),
-        state=torch.from_numpy(state_features(window, scales)).unsqueeze(0),
+        state=torch.from_numpy(state_features(window, scales, cfg, prior)).unsqueeze(0),
         state_text=[state_text(window)],
         prompt=[window.prompt],
     )

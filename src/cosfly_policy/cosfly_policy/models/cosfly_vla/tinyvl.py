@@ -37,7 +37,7 @@ from cosfly_policy.models.cosfly_vla.backbone import (
 )
 from cosfly_policy.models.cosfly_vla.configuration import META_QUERY_KINDS, CosFlyVLAConfig
 from cosfly_policy.models.cosfly_vla.pick import span_indices
-from cosfly_policy.models.cosfly_vla.processing import STATE_FEATURES
+from cosfly_policy.models.cosfly_vla.processing import num_state_features
 from cosfly_policy.models.cosfly_vla.tokenizer import WordTokenizer
 
 PIXEL_MEAN, PIXEL_STD = 0.45, 0.25
@@ -133,7 +133,7 @@ class TinyVL(Backbone):
         self.crop_pos = nn.Parameter(torch.randn(n_crop, d) * 0.02)
         self.frame_index = nn.Parameter(torch.randn(proc.frames, d) * 0.02)
         self.crop_box_proj = nn.Linear(5, d)
-        self.state_proj = nn.Linear(len(STATE_FEATURES), d)
+        self.state_proj = nn.Linear(num_state_features(proc), d)
         self.tok_emb = nn.Embedding(self.vocab_size, d)
         nn.init.normal_(self.tok_emb.weight, std=0.02)
         self.queries = nn.Parameter(torch.randn(sum(self.query_counts), d) * 0.02)

@@ -1,0 +1,92 @@
+"""cosfly-closedloop: score a policy on N evenly spaced episodes in-process (no ROS).
+
+The fast loop for iterating on a policy (runner.py): the same TrackingEnv, Policy interface
+and metric code as the ROS benchmark, without the graph or the bags. Headline figures still
+come from ``scripts/benchmark``; this is for deciding what to try next.
+
+    cosfly-closedloop --policy pursuit --suite seen-test --episodes 20 --no-render
+    cosfly-closedloop --policy cosfly-vla --suite unseen-test --episodes 12 --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="cosfly-closedloop",
+        description="Fly a policy on evenly spaced suite episodes in-process and print SR, "
+        "collisions, TCR, ATF, dErr and ADE (the bag evaluator's definitions).",
+    )
+    p.add_argument("--policy", default="cosfly-vla",
+                   help="cosfly-vla | openvla-style | servo | pursuit | expert")  # fmt: skip
+    p.add_argument("--checkpoint", default=None, help="checkpoint directory (learned policies)")
+    p.add_argument("--suite", default="seen-test", help="shipped suite name or a suite file")
+    p.add_argument("--split", default=None, help="only episodes whose suite field is this")
+    p.add_argument("--episodes", type=int, default=20, help="evenly spaced episodes (default 20)")
+    p.add_argument("--history", default="truth", choices=("truth", "predicted"))
+    p.add_argument("--no-render", action="store_true",
+                   help="skip the camera (only for policies that never read pixels)")  # fmt: skip
+    p.add_argument("--json", default=None, help="write the per-episode rows and summary here")
+    p.add_argument("--quiet", action="store_true", help="no per-episode lines")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from cosfly_sim.suites import load_suite
+
+    from cosfly_policy.runner import ClosedLoopRunner, evenly_spaced, summarise
+
+    suite = load_suite(args.suite)
+    specs = suite.split(args.split) if args.split else suite.episodes
+    specs = evenly_spaced(specs, args.episodes)
+    runner = ClosedLoopRunner(render=not args.no_render, history=args.history)
+    policy = make(args.policy, args.checkpoint, runner)
+    runs = []
+    t0 = time.monotonic()
+    try:
+        for i, spec in enumerate(specs):
+            run = runner.fly(policy, spec)
+            runs.append(run)
+            if not args.quiet:
+                m = run.metrics
+                print(
+                    f"[{i + 1}/{len(specs)}] {spec.episode_id} {spec.difficulty:6s} "
+                    f"sr={int(m['sr'])} tcr={m['tcr']:.2f} atf={m['atf']:2d} "
+                    f"derr={m['derr']:5.1f} coll={run.collided_with or '-'} "
+                    f"({time.monotonic() - t0:.0f} s)",
+                    flush=True,
+                )
+    finally:
+        runner.close()
+    summary = summarise(runs)
+    summary["policy"] = args.policy
+    summary["wall_s"] = round(time.monotonic() - t0, 1)
+    print(json.dumps(summary, indent=None))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        rows = [r.row() for r in runs]
+        Path(args.json).write_text(json.dumps({"episodes": rows, "summary": summary}, indent=1))
+    return 0
+
+
+def make(name: str, checkpoint: str | None, runner):
+    if name == "expert":
+        return runner.expert_policy()
+    if name == "pursuit":
+        from cosfly_policy.policies.pursuit import PursuitPolicy
+
+        return PursuitPolicy()
+    from cosfly_policy.policies import make_policy
+
+    return make_policy(name, checkpoint=checkpoint)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,231 @@
+"""Trail pursuit: the geometric action prior of CosFly-VLA, and a baseline (id ``pursuit``).
+
+It reads what every learned policy reads (the UAV poses and the previous frames' boxes and
+visibility; no pixels, never ``window.privileged``). Perception is the servo's
+(policies/servo.py): each visible box is back-projected through the camera model to the
+target's position on the ground, and a constant-velocity track extrapolates it while the
+target is hidden.
+
+Control follows the target's own trail. The target walks on sidewalks, so the air above
+the positions it has walked through is street, not building: the prior keeps a list of the
+target's past positions (breadcrumbs) and flies to the point of that trail one stand-off
+behind the target, measured along the trail, but never past a point from which the
+straight line of sight to the target would leave the trail corridor (``corridor_m``). At a
+corner that pulls the UAV up to the corner, where it sees down the new street, instead of
+leaving it behind a building. Yaw points the camera at the target's predicted position,
+and altitude goes to where the stand-off puts the target at the image centre.
+
+``PursuitPrior`` is stateful (the trail and the track persist across the decisions of an
+episode); ``chunk(window)`` answers an (8, 4) map-frame chunk and ``target_estimate()``
+the target's estimated position, which the model reads as features (processing.py).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from cosfly_sim.camera import DEFAULT_CAMERA
+from cosfly_sim.limits import ACTION_HORIZON, STANDOFF_M, STEP_DT, UAV_LIMITS, wrap_angle
+
+from cosfly_policy.interface import Prediction, Window
+from cosfly_policy.policies.servo import ServoConfig, ServoPolicy
+
+TARGET_CENTRE_Z = 0.875  # the servo's assumed target centre height (half of 1.75 m)
+
+
+@dataclass
+class PursuitConfig:
+    standoff_m: float = STANDOFF_M
+    corridor_m: float = 2.5  # how far the line of sight may stray from the trail
+    trail_spacing_m: float = 0.5  # breadcrumbs closer than this are merged
+    trail_length_m: float = 80.0  # older breadcrumbs are forgotten
+    max_extrapolation_s: float = 6.0  # dead reckoning stops after this long unseen
+    velocity_smoothing: float = 0.8  # weight of the newest velocity (turns must show fast)
+    hidden_standoff_m: float = 3.0  # lost: close in on where the target was last seen
+    gain: float = 0.8  # fraction of the way to the goal per step (momentum does the rest)
+    altitude_gain: float = 0.5
+    altitude_m: float = 0.0  # flight altitude; 0 = where the stand-off puts the target mid-image
+    lateral_m: float = 0.0  # most the start's sideways offset from the trail is kept (road side)
+    camera_pitch: float = DEFAULT_CAMERA.pitch
+
+
+class PursuitPrior:
+    def __init__(self, config: PursuitConfig | None = None) -> None:
+        self.config = config or PursuitConfig()
+        self._servo = ServoPolicy(
+            ServoConfig(
+                max_extrapolation_s=self.config.max_extrapolation_s,
+                velocity_smoothing=self.config.velocity_smoothing,
+            )
+        )
+        self.reset()
+
+    def reset(self) -> None:
+        self._servo.reset()
+        self.trail: list[np.ndarray] = []  # oldest first, (2,) map xy
+        self.lateral: float | None = None  # signed offset left of the walking direction (m)
+        self._last_stamp = -math.inf
+
+    # -- perception ---------------------------------------------------------------------
+    def update(self, window: Window) -> None:
+        """Fold one decision's history into the track and the trail."""
+        if window.stamp <= self._last_stamp:
+            self.reset()  # time went backwards: another episode
+        self._last_stamp = window.stamp
+        if not self.trail:  # the UAV's own start is free space: the trail's tail
+            self.trail.append(np.asarray(window.poses[0][:2], np.float64))
+        self._servo._update_track(window)
+        track = self._servo.track
+        if track is None:
+            return
+        for _, xyz in self._servo._observe(window):
+            self._add(np.asarray(xyz[:2], np.float64))
+        self._add(track.xy.copy())
+        speed = float(np.hypot(*track.vel))
+        if self.lateral is None and speed > 0.3:
+            # The start pose sits over the road beside the target's sidewalk: keep that side.
+            heading = track.vel / speed
+            rel = np.asarray(window.poses[-1][:2], np.float64) - track.xy
+            lat = float(heading[0] * rel[1] - heading[1] * rel[0])
+            self.lateral = float(np.clip(lat, -self.config.lateral_m, self.config.lateral_m))
+
+    def _add(self, xy: np.ndarray) -> None:
+        c = self.config
+        if self.trail and np.linalg.norm(xy - self.trail[-1]) < c.trail_spacing_m:
+            return
+        self.trail.append(xy)
+        total, keep = 0.0, len(self.trail) - 1
+        while keep > 0 and total < c.trail_length_m:
+            total += float(np.linalg.norm(self.trail[keep] - self.trail[keep - 1]))
+            keep -= 1
+        del self.trail[:keep]
+
+    @property
+    def seen(self) -> bool:
+        return self._servo.track is not None
+
+    def target_estimate(self, stamp: float) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """(xy (2,), velocity (2,), seconds since last seen) at ``stamp``, or None."""
+        track = self._servo.track
+        if track is None:
+            return None
+        xy = track.predict(stamp, self.config.max_extrapolation_s)
+        hidden = max(stamp - track.stamp, 0.0)
+        vel = track.vel if hidden <= self.config.max_extrapolation_s else np.zeros(2)
+        return xy, vel.copy(), hidden
+
+    # -- control ------------------------------------------------------------------------
+    def goal(self, target_xy: np.ndarray, trail: list[np.ndarray], horiz: float) -> np.ndarray:
+        """The point on the trail (walked back from ``target_xy``) ``horiz`` metres behind
+        it along the trail, or the farthest one from which the chord to the target stays
+        within the corridor."""
+        pts = [target_xy, *reversed(trail)]
+        best = pts[0]
+        walked = 0.0
+        for a, b in zip(pts[:-1], pts[1:], strict=False):
+            seg = float(np.linalg.norm(b - a))
+            if seg < 1e-6:
+                continue
+            for frac in (0.25, 0.5, 0.75, 1.0):
+                p = a + frac * (b - a)
+                if walked + frac * seg > horiz or np.linalg.norm(p - target_xy) > horiz:
+                    return best
+                if not self._chord_in_corridor(p, target_xy, pts):
+                    return best
+                best = p
+            walked += seg
+        return best
+
+    def _chord_in_corridor(self, p: np.ndarray, target: np.ndarray, pts: list) -> bool:
+        poly = np.asarray(pts)
+        for s in np.linspace(0.1, 0.9, 5):
+            q = p + s * (target - p)
+            if _distance_to_polyline(q, poly) > self.config.corridor_m:
+                return False
+        return True
+
+    def _side_offset(self, goal: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """The kept sideways offset, left of the goal -> target direction."""
+        if not self.lateral:
+            return np.zeros(2)
+        d = target - goal
+        n = float(np.hypot(*d))
+        if n < 1.0:
+            return np.zeros(2)
+        return self.lateral * np.array([-d[1], d[0]]) / n
+
+    def chunk(self, window: Window) -> np.ndarray:
+        """(H_a, 4) map-frame chunk; zeros before the target was ever seen."""
+        c = self.config
+        out = np.zeros((ACTION_HORIZON, 4), np.float32)
+        est = self.target_estimate(window.stamp)
+        if est is None:
+            return out
+        xy, vel, hidden = est
+        uav = np.asarray(window.poses[-1], np.float64).copy()
+        z_goal = c.altitude_m or TARGET_CENTRE_Z + c.standoff_m * math.sin(c.camera_pitch)
+        horiz = math.sqrt(max(c.standoff_m**2 - (z_goal - TARGET_CENTRE_Z) ** 2, 1.0))
+        lost = hidden > STEP_DT  # no visible frame in this window
+        last_seen = self._servo.track.xy
+        lim = UAV_LIMITS
+        for k in range(ACTION_HORIZON):
+            t_next = (k + 1) * STEP_DT
+            target_next = xy + vel * max(min(t_next, c.max_extrapolation_s - hidden), 0.0)
+            if lost:  # fly up the trail towards where it vanished, to see where it went
+                goal = self.goal(last_seen, self.trail[:-1], c.hidden_standoff_m)
+            else:
+                trail = [*self.trail, target_next]
+                goal = self.goal(target_next, trail[:-1], horiz)
+            goal = goal + self._side_offset(goal, target_next if not lost else last_seen)
+            move = c.gain * (goal - uav[:2])
+            n = float(np.hypot(*move))
+            if n > lim.max_step_xy:
+                move *= lim.max_step_xy / n
+            dz = float(np.clip(c.altitude_gain * (z_goal - uav[2]), -lim.max_step_z, lim.max_step_z))
+            after = uav[:2] + move
+            rel = target_next - after
+            dyaw = wrap_angle(math.atan2(rel[1], rel[0]) - float(uav[3]))
+            dyaw = float(np.clip(dyaw, -lim.max_step_yaw, lim.max_step_yaw))
+            out[k] = (move[0], move[1], dz, dyaw)
+            uav = uav + out[k]
+        return out
+
+
+def _distance_to_polyline(q: np.ndarray, poly: np.ndarray) -> float:
+    a, b = poly[:-1], poly[1:]
+    ab = b - a
+    denom = np.maximum((ab**2).sum(1), 1e-9)
+    t = np.clip(((q - a) * ab).sum(1) / denom, 0.0, 1.0)
+    proj = a + t[:, None] * ab
+    return float(np.min(np.linalg.norm(proj - q, axis=1))) if len(poly) > 1 else float(
+        np.linalg.norm(q - poly[0])
+    )
+
+
+class PursuitPolicy:
+    """Policy id ``pursuit``: the prior on its own (the ablation floor of CosFly-VLA)."""
+
+    name = "pursuit"
+
+    def __init__(self, config: PursuitConfig | None = None) -> None:
+        self.prior = PursuitPrior(config)
+
+    def reset(self) -> None:
+        self.prior.reset()
+
+    def predict(self, window: Window) -> Prediction:
+        window.validate()
+        self.prior.update(window)
+        if not self.prior.seen:
+            return Prediction.hold("pursuit: target never seen")
+        box = self.prior._servo._predict_box(
+            np.asarray(window.poses[-1], np.float64), self.prior.target_estimate(window.stamp)[0]
+        )
+        return Prediction(
+            box=box, visibility=float(bool(window.visible[-1])), chunk=self.prior.chunk(window)
+        )
+
+
+__all__ = ["PursuitConfig", "PursuitPolicy", "PursuitPrior"]

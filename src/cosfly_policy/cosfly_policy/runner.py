@@ -1,0 +1,235 @@
+"""The in-process closed loop: a ``Policy`` flying ``TrackingEnv`` episodes, no ROS.
+
+One runner serves fast evaluation (``cosfly-closedloop``), closed-loop data aggregation
+(training/dagger.py) and RL rollouts. It assembles each decision's ``Window`` the way the
+tracker node does (tracker_core.py): the newest 5 frames, their UAV poses, and the previous
+frames' boxes and visibility from the simulator's truth (``history="truth"``, the paper's
+protocol) or from the policy's own last prediction (``history="predicted"``); it runs the
+receding-horizon controller on the chunk, and scores the episode with the same metric code
+as the bag evaluator (``cosfly_eval.metrics.evaluate_series``), so both agree frame for frame.
+
+A policy that raises or answers a non-finite chunk gets a hold (zero delta), counted in
+``EpisodeRun.holds``, exactly as the tracker does; the episode goes on.
+
+``render=False`` skips the camera: the window's frames are black. Only policies that never
+look at pixels (servo, pursuit, expert) may be scored that way; it is ~10x faster.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from cosfly_sim.limits import HISTORY_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
+
+from cosfly_policy.controller import RecedingHorizonController
+from cosfly_policy.interface import Policy, Prediction, Window
+
+HISTORY_MODES = ("truth", "predicted")
+BLACK_FRAMES = np.zeros((HISTORY_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH, 3), np.uint8)
+
+
+@dataclass
+class Decision:
+    """One visited decision step, kept for data aggregation.
+
+    window: what the policy saw; prediction: what it answered (a hold on failure);
+    executed: (4,) the delta flown; expert_chunk: (H_a, 4) the privileged expert's chunk
+    from the same state (when labelled); by_expert: the expert flew this step (mixing)."""
+
+    window: Window
+    prediction: Prediction
+    executed: np.ndarray
+    expert_chunk: np.ndarray | None = None
+    by_expert: bool = False
+    truth_box: np.ndarray | None = None  # (4,) the newest frame's true box, 0-1000 grid
+    truth_visible: bool = False
+
+
+@dataclass
+class EpisodeRun:
+    episode_id: str
+    suite: str
+    difficulty: str
+    metrics: dict  # cosfly_eval.metrics.EpisodeMetrics.to_dict()
+    holds: int = 0  # decisions that could not be made (exception / non-finite answer)
+    collided_with: str = ""
+    decisions: list[Decision] = field(default_factory=list)
+
+    def row(self) -> dict:
+        """One report.json episode row (DESIGN.md section 9)."""
+        return {
+            "episode_id": self.episode_id,
+            "suite": self.suite,
+            "difficulty": self.difficulty,
+            "valid": True,
+            "reason": "",
+            **self.metrics,
+            "holds": self.holds,
+            "collided_with": self.collided_with,
+        }
+
+
+class ExpertAsPolicy:
+    """The privileged expert behind the Policy interface, for the in-process loop only:
+    it reads the live env's plan (the ROS graph uses cosfly_sim.expert_policy instead)."""
+
+    name = "expert"
+
+    def __init__(self, env) -> None:
+        self.env = env
+
+    def reset(self) -> None:
+        """No state of its own."""
+
+    def predict(self, window: Window) -> Prediction:
+        chunk = np.asarray(self.env.expert_chunk(), np.float32)
+        box = np.asarray(window.boxes[-1], np.float32)
+        return Prediction(box=box, visibility=float(window.visible[-1]), chunk=chunk)
+
+
+class ClosedLoopRunner:
+    """Owns one TrackingEnv (one PyBullet client); flies one episode at a time."""
+
+    def __init__(self, render: bool = True, history: str = "truth", seed_offset: int = 0):
+        from cosfly_sim.env import TrackingEnv
+
+        if history not in HISTORY_MODES:
+            raise ValueError(f"history must be one of {HISTORY_MODES}, got {history!r}")
+        self.render = render
+        self.history = history
+        self.env = TrackingEnv(render=render, seed_offset=seed_offset)
+        self.controller = RecedingHorizonController()
+
+    def close(self) -> None:
+        self.env.close()
+
+    def expert_policy(self) -> ExpertAsPolicy:
+        return ExpertAsPolicy(self.env)
+
+    def _window(self, frames: list, prompt: str, last: Prediction | None) -> Window:
+        recent = frames[-HISTORY_FRAMES:]
+        if self.history == "truth":
+            boxes = np.stack([f.truth.bbox for f in recent[:-1]]).astype(np.float32)
+            visible = np.array([f.truth.visible for f in recent[:-1]], bool)
+        else:
+            box = np.zeros(4, np.float32) if last is None else np.asarray(last.box, np.float32)
+            vis = last is not None and last.visibility >= 0.5
+            boxes = np.tile(box, (HISTORY_FRAMES - 1, 1))
+            visible = np.full(HISTORY_FRAMES - 1, vis, bool)
+        images = np.stack([f.image for f in recent]) if self.render else BLACK_FRAMES
+        return Window(
+            frames=images,
+            prompt=prompt,
+            poses=np.stack([f.uav_pose for f in recent]),
+            boxes=boxes,
+            visible=visible,
+            step=self.env.step_index,
+            stamp=float(recent[-1].stamp),
+        )
+
+    def fly(
+        self,
+        policy: Policy,
+        spec,
+        *,
+        label: bool = False,
+        expert_prob: float = 0.0,
+        rng: np.random.Generator | None = None,
+        keep: bool = False,
+        on_step: Callable[[int], None] | None = None,
+    ) -> EpisodeRun:
+        """Fly one episode. label: compute the expert's chunk at every visited step;
+        expert_prob: chance that the expert, not the policy, flies a step (DAgger's beta;
+        needs rng); keep: return the decisions (windows included) for aggregation."""
+        from cosfly_eval.metrics import EpisodeSeries, evaluate_series
+
+        env = self.env
+        frames = list(env.reset(spec))
+        policy.reset()
+        self.controller.reset()
+        decisions: list[Decision] = []
+        holds = 0
+        last: Prediction | None = None
+        while not env.done:
+            window = self._window(frames, spec.prompt, last)
+            try:
+                pred = policy.predict(window)
+                if not isinstance(pred, Prediction) or not pred.is_finite():
+                    raise ValueError("non-finite or malformed answer")
+            except Exception:  # the tracker's rule: any failed decision becomes a hold
+                pred = None
+            expert = env.expert_chunk() if (label or expert_prob > 0.0) else None
+            by_expert = bool(expert_prob > 0.0 and rng is not None and rng.random() < expert_prob)
+            if by_expert:
+                control = self.controller.step(expert)
+            elif pred is None:
+                holds += 1
+                control = self.controller.hold()
+            else:
+                control = self.controller.step(pred.chunk)
+                if control.hold:
+                    holds += 1
+            if pred is not None:
+                last = pred
+            if keep:
+                truth = frames[-1].truth
+                decisions.append(
+                    Decision(window, pred or Prediction.hold("failed"), control.executed,
+                             expert, by_expert, np.asarray(truth.bbox, np.float32),
+                             bool(truth.visible))
+                )  # fmt: skip
+            frames.extend(env.step(control.executed).frames)
+            if on_step is not None:
+                on_step(env.step_index)
+        truths = [f.truth for f in frames]
+        series = EpisodeSeries(
+            visible=np.array([t.visible for t in truths], bool),
+            vis_frac=np.array([t.vis_frac for t in truths], float),
+            distance=np.array([t.distance for t in truths], float),
+            uav_xyz=np.stack([f.uav_pose[:3] for f in frames]),
+            expert_xyz=env.expert_path()[:, :3],
+            planned_frames=spec.planned_frames,
+            steps=env.step_index,
+            collision=bool(env.collided_with),
+        )
+        return EpisodeRun(
+            episode_id=spec.episode_id,
+            suite=spec.suite,
+            difficulty=spec.difficulty,
+            metrics=evaluate_series(series).to_dict(),
+            holds=holds,
+            collided_with=env.collided_with,
+            decisions=decisions,
+        )
+
+
+def evenly_spaced(specs: list, count: int) -> list:
+    """``count`` episodes spread evenly over a suite (every grade when it is ordered)."""
+    if count >= len(specs):
+        return list(specs)
+    idx = np.linspace(0, len(specs) - 1, count).round().astype(int)
+    return [specs[i] for i in idx]
+
+
+def summarise(runs: list[EpisodeRun]) -> dict:
+    """SR, collision rate, TCR, ATF, dErr, ADE means over episodes (and per grade SR)."""
+    if not runs:
+        return {}
+    m = [r.metrics for r in runs]
+    out = {
+        "episodes": len(runs),
+        "sr": float(np.mean([x["sr"] for x in m])),
+        "collision": float(np.mean([x["collision"] for x in m])),
+        "tcr": float(np.mean([x["tcr"] for x in m])),
+        "atf": float(np.mean([x["atf"] for x in m])),
+        "derr": float(np.mean([x["derr"] for x in m])),
+        "ade": float(np.mean([x["ade"] for x in m])),
+        "holds": int(sum(r.holds for r in runs)),
+    }
+    for grade in ("Easy", "Medium", "Hard"):
+        sel = [r.metrics["sr"] for r in runs if r.difficulty == grade]
+        if sel:
+            out[f"sr_{grade.lower()}"] = float(np.mean(sel))
+    return out

@@ -1,0 +1,329 @@
+"""Closed-loop data aggregation (DAgger) with the privileged expert, over a sample cache.
+
+A round: fly the current CosFly-VLA policy on train-split episodes (runner.py), with the
+expert flying a step instead at rate beta_r = beta0 * decay^r; label every visited
+decision with the expert's chunk from that state; process each decision once into the
+exact tensors the model consumes (``SampleCache``: uint8 pixels, memory-mapped, no
+decoding at train time); then fine-tune on everything aggregated so far.
+
+The model's action target is what ``processing.chunk_to_model`` makes of the expert's
+chunk: the residual over the pursuit prior, in the heading frame, when the config asks
+for them. ``init_from`` turns a v1 checkpoint (map frame, no prior) into the new layout:
+every weight that fits is kept, the new state columns start at zero, and the action
+expert's output layer is zeroed so that the policy starts exactly as its prior.
+
+Resumable: each finished round writes ``round-R/done.json`` and the checkpoint it
+trained; a rerun skips finished rounds and episode shards that are already on disk, and
+refuses a different config (``dagger_config.json``).
+
+    python -m cosfly_policy.training.dagger --out runs/dagger --rounds 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import multiprocessing as mp
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint, save_checkpoint
+from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
+from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
+from cosfly_policy.models.cosfly_vla.processing import (
+    ModelInputs,
+    Targets,
+    chunk_to_model,
+    make_targets,
+    process_window,
+)
+
+log = logging.getLogger("cosfly.dagger")
+
+PIXEL_ARRAYS = ("frames", "crop")
+FLOAT_ARRAYS = ("crop_box", "state", "chunk", "box", "box_valid", "visible")
+
+
+@dataclass
+class DaggerConfig:
+    init_from: str = ""  # checkpoint to start from ("" = the shipped default)
+    suite: str = "train"
+    rounds: int = 2
+    episodes_per_round: int = 16
+    beta0: float = 0.5  # chance that the expert flies a step in round 0
+    beta_decay: float = 0.5
+    steps_per_round: int = 600
+    batch_size: int = 16
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    workers: int = 2
+    seed: int = 0
+    egocentric: bool = True
+    target_features: bool = True
+    prior: str = "pursuit"
+
+    def model_config(self, base: CosFlyVLAConfig) -> CosFlyVLAConfig:
+        cfg = CosFlyVLAConfig.from_dict(base.to_dict())
+        cfg.processing.egocentric = self.egocentric
+        cfg.processing.target_features = self.target_features
+        cfg.processing.prior = self.prior
+        return cfg
+
+
+# --- the sample cache --------------------------------------------------------------------
+def to_cached(inputs: ModelInputs, targets: Targets) -> dict[str, np.ndarray]:
+    """One processed sample as the arrays the cache stores (pixels as uint8)."""
+    return {
+        "frames": _to_uint8(inputs.frames[0]),
+        "crop": _to_uint8(inputs.crop[0]),
+        "crop_box": inputs.crop_box[0].numpy(),
+        "state": inputs.state[0].numpy(),
+        "chunk": targets.chunk[0].numpy(),
+        "box": targets.box[0].numpy(),
+        "box_valid": targets.box_valid.numpy().reshape(()),
+        "visible": targets.visible.numpy().reshape(()),
+    }
+
+
+def _to_uint8(x: torch.Tensor) -> np.ndarray:
+    return torch.round(x * 255.0).clamp_(0, 255).to(torch.uint8).numpy()
+
+
+def write_shard(path: Path, samples: list[dict[str, np.ndarray]], prompts: list[str]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.mkdir(parents=True, exist_ok=True)
+    for key in (*PIXEL_ARRAYS, *FLOAT_ARRAYS):
+        np.save(tmp / f"{key}.npy", np.stack([s[key] for s in samples]))
+    (tmp / "prompts.json").write_text(json.dumps(prompts))
+    tmp.rename(path)  # a shard exists only once complete
+
+
+class SampleCache:
+    """Every shard under ``root`` (``*/shard-*``), memory-mapped."""
+
+    def __init__(self, root: Path) -> None:
+        self.shards = []
+        for path in sorted(Path(root).glob("round-*/shard-*")):
+            if path.name.endswith(".tmp"):
+                continue
+            try:
+                arrays = {k: np.load(path / f"{k}.npy", mmap_mode="r")
+                          for k in (*PIXEL_ARRAYS, *FLOAT_ARRAYS)}  # fmt: skip
+                prompts = json.loads((path / "prompts.json").read_text())
+            except (OSError, ValueError) as exc:
+                raise ValueError(f"corrupt cache shard {path}: {exc}") from exc
+            n = len(prompts)
+            bad = [k for k, v in arrays.items() if v.shape[0] != n]
+            if bad:
+                raise ValueError(f"corrupt cache shard {path}: {bad} disagree with {n} prompts")
+            self.shards.append((arrays, prompts))
+        self.index = [(i, j) for i, (_, p) in enumerate(self.shards) for j in range(len(p))]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def batch(self, rows: list[int]) -> tuple[ModelInputs, Targets]:
+        picks = [self.index[r] for r in rows]
+
+        def stack(key):
+            return torch.from_numpy(np.stack([self.shards[i][0][key][j] for i, j in picks]))
+
+        inputs = ModelInputs(
+            frames=stack("frames").float().mul_(1.0 / 255.0),
+            crop=stack("crop").float().mul_(1.0 / 255.0),
+            crop_box=stack("crop_box").float(),
+            state=stack("state").float(),
+            state_text=["" for _ in picks],
+            prompt=[self.shards[i][1][j] for i, j in picks],
+        )
+        targets = Targets(
+            chunk=stack("chunk").float(),
+            box=stack("box").float(),
+            box_valid=stack("box_valid").float().reshape(-1),
+            visible=stack("visible").float().reshape(-1),
+            weight=torch.ones(len(picks)),
+        )
+        return inputs, targets
+
+
+# --- rounds ------------------------------------------------------------------------------
+def init_model(source: str, cfg: DaggerConfig) -> CosFlyVLA:
+    """A v1 checkpoint carried over to the DAgger config (module docstring)."""
+    from cosfly_policy.policies import default_checkpoint
+
+    old = load_checkpoint(source or default_checkpoint("cosfly-vla"))
+    new_cfg = cfg.model_config(old.config)
+    model = CosFlyVLA(new_cfg)
+    own = model.state_dict()
+    for name, value in old.state_dict().items():
+        if name not in own:
+            continue
+        if own[name].shape == value.shape:
+            own[name] = value.clone()
+        elif name.endswith("state_proj.weight"):
+            own[name].zero_()
+            own[name][:, : value.shape[1]] = value
+    model.load_state_dict(own)
+    if new_cfg.processing.prior != "none":
+        torch.nn.init.zeros_(model.action_expert.out.weight)
+        torch.nn.init.zeros_(model.action_expert.out.bias)
+    model.normaliser = old.normaliser
+    return model
+
+
+def collect_episode(args: tuple) -> tuple[str, int, int]:
+    """Worker: fly one episode, write its shard. -> (episode_id, samples, holds)."""
+    ckpt, spec_dict, beta, seed, shard = args
+    torch.set_num_threads(1)
+    from cosfly_sim.episode import EpisodeSpec
+
+    from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
+    from cosfly_policy.runner import ClosedLoopRunner
+
+    spec = EpisodeSpec.from_dict(spec_dict)
+    policy = CosFlyVLAPolicy(checkpoint=ckpt, flow_source="mean", seed=seed)
+    runner = ClosedLoopRunner(render=True)
+    try:
+        run = runner.fly(policy, spec, label=True, expert_prob=beta,
+                         rng=np.random.default_rng(seed), keep=True)  # fmt: skip
+    finally:
+        runner.close()
+    cfg = policy.config
+    samples, prompts = [], []
+    for d in run.decisions:
+        prior = d.prediction.extra.get("prior")
+        if d.expert_chunk is None or "hold" in d.prediction.extra:
+            continue
+        inputs = process_window(d.window, cfg.processing, cfg.scales, prior)
+        targets = make_targets(np.zeros((8, 4)), d.truth_box, d.truth_visible)
+        targets.chunk = chunk_to_model(
+            d.expert_chunk, d.window.poses[-1], cfg.processing, prior, policy.model.normaliser
+        ).unsqueeze(0)
+        samples.append(to_cached(inputs, targets))
+        prompts.append(d.window.prompt)
+    if samples:
+        write_shard(Path(shard), samples, prompts)
+    return spec.episode_id, len(samples), run.holds
+
+
+def train_round(model: CosFlyVLA, cache: SampleCache, cfg: DaggerConfig, r: int) -> dict:
+    gen = torch.Generator().manual_seed(cfg.seed * 1000 + r)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    model.train()
+    losses, t0 = [], time.monotonic()
+    for step in range(cfg.steps_per_round):
+        lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps_per_round))
+        for group in opt.param_groups:
+            group["lr"] = lr
+        rows = torch.randint(len(cache), (cfg.batch_size,), generator=gen).tolist()
+        inputs, targets = cache.batch(rows)
+        out = model(inputs, targets, generator=gen)
+        if not torch.isfinite(out.total):
+            log.warning("round %d step %d: non-finite loss, batch skipped", r, step)
+            continue
+        opt.zero_grad(set_to_none=True)
+        out.total.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        losses.append(out.as_floats())
+        if (step + 1) % 50 == 0:
+            last = {k: np.mean([x[k] for x in losses[-50:]]) for k in losses[-1]}
+            rate = (step + 1) * cfg.batch_size / (time.monotonic() - t0)
+            log.info("round %d step %d/%d act %.4f box %.4f vis %.4f (%.1f samples/s)",
+                     r, step + 1, cfg.steps_per_round, last["act"], last["box"], last["vis"],
+                     rate)  # fmt: skip
+    model.eval()
+    tail = losses[-50:] or [{"act": float("nan"), "box": float("nan"), "vis": float("nan")}]
+    return {k: float(np.mean([x[k] for x in tail])) for k in ("act", "box", "vis")} | {
+        "train_s": round(time.monotonic() - t0, 1),
+        "samples_per_s": round(len(losses) * cfg.batch_size / (time.monotonic() - t0), 2),
+    }
+
+
+def run(cfg: DaggerConfig, out: Path) -> Path:
+    from cosfly_sim.suites import load_suite
+
+    from cosfly_policy.runner import evenly_spaced
+
+    out.mkdir(parents=True, exist_ok=True)
+    stored = out / "dagger_config.json"
+    if stored.exists() and json.loads(stored.read_text()) != asdict(cfg):
+        raise ValueError(f"{stored}: a resume with a different config (delete {out} or match it)")
+    stored.write_text(json.dumps(asdict(cfg), indent=1))
+    specs = load_suite(cfg.suite).episodes
+    rng = np.random.default_rng(cfg.seed)
+    order = rng.permutation(len(specs))
+    ckpt = out / "round-init"
+    if not (ckpt / "config.json").exists():
+        save_checkpoint(init_model(cfg.init_from, cfg), ckpt, {"stage": "dagger-init"})
+    for r in range(cfg.rounds):
+        rdir = out / f"round-{r}"
+        done = rdir / "done.json"
+        if done.exists():
+            ckpt = rdir / "checkpoint"
+            continue
+        rdir.mkdir(exist_ok=True)
+        beta = cfg.beta0 * cfg.beta_decay**r
+        picks = order[r * cfg.episodes_per_round : (r + 1) * cfg.episodes_per_round]
+        chosen = evenly_spaced([specs[i] for i in sorted(picks)], cfg.episodes_per_round)
+        jobs = []
+        for e, spec in enumerate(chosen):
+            shard = rdir / f"shard-{e:03d}-{spec.episode_id}"
+            if not shard.exists():
+                jobs.append((str(ckpt), spec.to_dict(), beta, cfg.seed * 7919 + r * 101 + e,
+                             str(shard)))  # fmt: skip
+        t0 = time.monotonic()
+        log.info("round %d: %d episodes to fly (beta %.2f) with %s", r, len(jobs), beta, ckpt)
+        with mp.get_context("spawn").Pool(cfg.workers) as pool:
+            for k, (eid, n, holds) in enumerate(pool.imap_unordered(collect_episode, jobs)):
+                log.info("round %d: [%d/%d] %s: %d samples, %d holds", r, k + 1, len(jobs),
+                         eid, n, holds)  # fmt: skip
+        collect_s = time.monotonic() - t0
+        cache = SampleCache(out)
+        log.info("round %d: training on %d cached samples", r, len(cache))
+        model = load_checkpoint(ckpt)
+        stats = train_round(model, cache, cfg, r)
+        save_checkpoint(model, rdir / "checkpoint",
+                        {"stage": f"dagger-{r}", "flow_source": "mean", **stats})  # fmt: skip
+        ckpt = rdir / "checkpoint"
+        done.write_text(json.dumps({"round": r, "beta": beta, "samples": len(cache),
+                                    "collect_s": round(collect_s, 1), **stats}, indent=1))  # fmt: skip
+        log.info("round %d done: %s", r, json.loads(done.read_text()))
+    return ckpt
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="cosfly-dagger",
+        description="Closed-loop data aggregation with the privileged expert (resumable).",
+    )
+    p.add_argument("--out", required=True, help="run folder (cache shards, checkpoints)")
+    defaults = DaggerConfig()
+    for name, value in asdict(defaults).items():
+        kind = type(value)
+        if kind is bool:
+            p.add_argument(f"--{name.replace('_', '-')}", type=lambda s: s.lower() in
+                           ("1", "true", "yes"), default=value)  # fmt: skip
+        else:
+            p.add_argument(f"--{name.replace('_', '-')}", type=kind, default=value)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    args = vars(build_parser().parse_args(argv))
+    out = Path(args.pop("out"))
+    ckpt = run(DaggerConfig(**args), out)
+    print(f"final checkpoint: {ckpt}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
