@@ -22,6 +22,7 @@ setup(
         "console_scripts": [
             "tracker = cosfly_policy.tracker_node:main",
             "cosfly-train = cosfly_policy.training.cli:main",
+            "cosfly-closedloop = cosfly_policy.closedloop_cli:main",
         ],
     },
 )

@@ -35,7 +35,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-POLICIES = ("cosfly-vla", "openvla-style", "servo", "expert")
+POLICIES = ("cosfly-vla", "openvla-style", "servo", "pursuit", "expert")
 END_STATES = {1: "DONE", 2: "COLLISION", 3: "ABORTED"}
 
 EPILOG = """\

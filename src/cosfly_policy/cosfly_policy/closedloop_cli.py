@@ -79,10 +79,6 @@ def main(argv: list[str] | None = None) -> int:
 def make(name: str, checkpoint: str | None, runner):
     if name == "expert":
         return runner.expert_policy()
-    if name == "pursuit":
-        from cosfly_policy.policies.pursuit import PursuitPolicy
-
-        return PursuitPolicy()
     from cosfly_policy.policies import make_policy
 
     return make_policy(name, checkpoint=checkpoint)

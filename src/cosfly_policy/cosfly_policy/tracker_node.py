@@ -69,7 +69,7 @@ example:
   ros2 run cosfly_policy tracker --ros-args -p policy:=servo -p history_source:=predicted
 """
 
-POLICIES = ("cosfly-vla", "openvla-style", "servo", "expert")
+POLICIES = ("cosfly-vla", "openvla-style", "servo", "pursuit", "expert")
 
 
 LEARNED = ("cosfly-vla", "openvla-style")

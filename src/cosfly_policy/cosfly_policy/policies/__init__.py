@@ -5,6 +5,8 @@ Policies (all behind ``interface.Policy``):
 - ``cosfly-vla``    CosFlyVLAPolicy (policies/cosfly_vla_policy.py), the CosFly-VLA model.
 - ``openvla-style`` OpenVLAStylePolicy (policies/openvla_style.py), 256-bin action tokens.
 - ``servo``         ServoPolicy (policies/servo.py), classical PID visual servo; no weights.
+- ``pursuit``       PursuitPolicy (policies/pursuit.py), trail pursuit of the back-projected
+                    target: CosFly-VLA's action prior on its own; no weights.
 - ``expert``        cosfly_sim.expert_policy.ExpertPolicy, privileged (reads
                     ``Window.privileged``); imported lazily so cosfly_policy does not need
                     the simulator unless the expert is asked for.
@@ -37,7 +39,7 @@ from cosfly_policy.interface import Policy
 
 log = logging.getLogger(__name__)
 
-POLICY_NAMES = ("cosfly-vla", "openvla-style", "servo", "expert")
+POLICY_NAMES = ("cosfly-vla", "openvla-style", "servo", "pursuit", "expert")
 RANDOM_CHECKPOINT = "random"
 DEFAULT_CHECKPOINT_DIRS = {"cosfly-vla": "default", "openvla-style": "openvla-style"}
 
@@ -89,6 +91,10 @@ def make_policy(
         from cosfly_policy.policies.servo import ServoPolicy
 
         return ServoPolicy(kw.pop("servo_config", None), **kw)
+    if name == "pursuit":
+        from cosfly_policy.policies.pursuit import PursuitPolicy
+
+        return PursuitPolicy(kw.pop("pursuit_config", None), **kw)
     if name == "expert":
         from cosfly_sim.expert_policy import ExpertPolicy
 

@@ -132,7 +132,10 @@ class CosFlyVLAPolicy:
             box=(out.box[0].cpu().numpy() * BOX_GRID).astype(np.float32),
             visibility=float(out.visibility[0]),
             chunk=chunk_to_wire(
-                out.chunk[0], window.poses[-1], self.config.processing, prior,
+                out.chunk[0],
+                window.poses[-1],
+                self.config.processing,
+                prior,
                 self.model.normaliser,
             ),  # fmt: skip
             extra=extra,

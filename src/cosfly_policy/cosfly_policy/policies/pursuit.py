@@ -183,7 +183,9 @@ class PursuitPrior:
             n = float(np.hypot(*move))
             if n > lim.max_step_xy:
                 move *= lim.max_step_xy / n
-            dz = float(np.clip(c.altitude_gain * (z_goal - uav[2]), -lim.max_step_z, lim.max_step_z))
+            dz = float(
+                np.clip(c.altitude_gain * (z_goal - uav[2]), -lim.max_step_z, lim.max_step_z)
+            )
             after = uav[:2] + move
             rel = target_next - after
             dyaw = wrap_angle(math.atan2(rel[1], rel[0]) - float(uav[3]))
@@ -199,8 +201,10 @@ def _distance_to_polyline(q: np.ndarray, poly: np.ndarray) -> float:
     denom = np.maximum((ab**2).sum(1), 1e-9)
     t = np.clip(((q - a) * ab).sum(1) / denom, 0.0, 1.0)
     proj = a + t[:, None] * ab
-    return float(np.min(np.linalg.norm(proj - q, axis=1))) if len(poly) > 1 else float(
-        np.linalg.norm(q - poly[0])
+    return (
+        float(np.min(np.linalg.norm(proj - q, axis=1)))
+        if len(poly) > 1
+        else float(np.linalg.norm(q - poly[0]))
     )
 
 

@@ -195,6 +195,10 @@ def main(argv: list[str] | None = None) -> int:
         from cosfly_policy.rl.cli import main as rl_main
 
         return rl_main(argv[1:])
+    if argv[:1] == ["dagger"]:  # closed-loop data aggregation (training/dagger.py)
+        from cosfly_policy.training.dagger import main as dagger_main
+
+        return dagger_main(argv[1:])
     args = make_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     import torch

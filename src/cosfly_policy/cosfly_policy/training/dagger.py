@@ -16,7 +16,7 @@ Resumable: each finished round writes ``round-R/done.json`` and the checkpoint i
 trained; a rerun skips finished rounds and episode shards that are already on disk, and
 refuses a different config (``dagger_config.json``).
 
-    python -m cosfly_policy.training.dagger --out runs/dagger --rounds 2
+    cosfly-train dagger --out runs/dagger --rounds 3 --export PATH
 """
 
 from __future__ import annotations
@@ -301,10 +301,11 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="cosfly-dagger",
+        prog="cosfly-train dagger",
         description="Closed-loop data aggregation with the privileged expert (resumable).",
     )
     p.add_argument("--out", required=True, help="run folder (cache shards, checkpoints)")
+    p.add_argument("--export", default=None, help="copy the final checkpoint here")
     defaults = DaggerConfig()
     for name, value in asdict(defaults).items():
         kind = type(value)
@@ -320,7 +321,19 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     args = vars(build_parser().parse_args(argv))
     out = Path(args.pop("out"))
-    ckpt = run(DaggerConfig(**args), out)
+    export = args.pop("export")
+    try:
+        ckpt = run(DaggerConfig(**args), out)
+    except ValueError as exc:
+        print(f"cosfly-train dagger: error: {exc}", file=sys.stderr)
+        return 2
+    if export:
+        import shutil
+
+        Path(export).mkdir(parents=True, exist_ok=True)
+        for name in ("model.safetensors", "config.json"):
+            shutil.copy2(ckpt / name, Path(export) / name)
+        log.info("exported %s -> %s", ckpt, export)
     print(f"final checkpoint: {ckpt}")
     return 0
 

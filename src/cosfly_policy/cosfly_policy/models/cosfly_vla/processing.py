@@ -235,8 +235,11 @@ def state_features(
 
 
 def chunk_to_model(
-    chunk: np.ndarray, window_pose: np.ndarray, cfg: ProcessingConfig,
-    prior: PriorInputs | None, normaliser: ActionNormaliser,
+    chunk: np.ndarray,
+    window_pose: np.ndarray,
+    cfg: ProcessingConfig,
+    prior: PriorInputs | None,
+    normaliser: ActionNormaliser,
 ) -> torch.Tensor:
     """(H_a, 4) wire chunk (map frame) -> the normalised tensor the flow expert predicts:
     the residual over the prior (if any), in the heading frame (if egocentric)."""
@@ -249,8 +252,11 @@ def chunk_to_model(
 
 
 def chunk_to_wire(
-    model_chunk: torch.Tensor, window_pose: np.ndarray, cfg: ProcessingConfig,
-    prior: PriorInputs | None, normaliser: ActionNormaliser,
+    model_chunk: torch.Tensor,
+    window_pose: np.ndarray,
+    cfg: ProcessingConfig,
+    prior: PriorInputs | None,
+    normaliser: ActionNormaliser,
 ) -> np.ndarray:
     """Inverse of ``chunk_to_model``: (H_a, 4) float32 map-frame wire chunk."""
     chunk = normaliser.to_wire(model_chunk).astype(np.float64)

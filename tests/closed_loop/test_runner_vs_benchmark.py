@@ -1,0 +1,86 @@
+"""The in-process runner scores an episode exactly as the ROS benchmark does.
+
+Both fly the same short episodes with the same deterministic policy: once through the real
+graph (bridge, tracker and recorder processes, lockstep, scored from the bags) and once
+in-process (runner.py). Their closed-loop metrics must agree."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+FRAMES = 20  # 3 executed decision steps
+
+
+@pytest.fixture(scope="module")
+def short_suite(tmp_path_factory):
+    from cosfly_sim.env import TrackingEnv
+    from cosfly_sim.generation import sample_spec
+    from cosfly_sim.suites import SUITE_VERSION, Suite
+
+    env = TrackingEnv(render=False)
+    try:
+        specs = [sample_spec(env, "loop-test", "downtown", 0, s, planned_frames=FRAMES)
+                 for s in (3, 5)]  # fmt: skip
+    finally:
+        env.close()
+    path = tmp_path_factory.mktemp("suite") / "loop-test.json"
+    Suite("loop-test", SUITE_VERSION, specs).save(path)
+    return path, specs
+
+
+@pytest.mark.parametrize("policy", ["pursuit", "servo"])
+def test_in_process_metrics_match_the_ros_benchmark(short_suite, tmp_path, policy):
+    from cosfly_policy.policies import make_policy
+    from cosfly_policy.runner import ClosedLoopRunner
+
+    from cosfly_eval import benchmark
+
+    suite_path, specs = short_suite
+    out = tmp_path / "run"
+    argv = ["--suite", str(suite_path), "--policy", policy, "--out", str(out), "--no-plots"]
+    assert benchmark.main(argv) == 0
+    ros = {e["episode_id"]: e for e in json.loads((out / "report.json").read_text())["episodes"]}
+
+    runner = ClosedLoopRunner(render=True)
+    try:
+        local = {s.episode_id: runner.fly(make_policy(policy), s).metrics for s in specs}
+    finally:
+        runner.close()
+    assert set(ros) == set(local)
+    for eid, mine in local.items():
+        theirs = ros[eid]
+        assert theirs["valid"], theirs["reason"]
+        for key in ("sr", "collision", "atf", "frames", "steps"):
+            assert mine[key] == theirs[key], (eid, key, mine[key], theirs[key])
+        for key in ("tcr", "ade", "derr", "occ_rate"):
+            assert mine[key] == pytest.approx(theirs[key], abs=1e-3), (eid, key)
+
+
+def test_a_failing_policy_is_held_and_counted(short_suite):
+    import numpy as np
+    from cosfly_policy.interface import Prediction
+    from cosfly_policy.runner import ClosedLoopRunner
+
+    class Broken:
+        name = "broken"
+
+        def reset(self):
+            self.calls = 0
+
+        def predict(self, window):
+            self.calls += 1
+            if self.calls == 1:
+                raise RuntimeError("boom")
+            return Prediction(np.zeros(4), 0.5, np.full((8, 4), np.nan))
+
+    _, specs = short_suite
+    runner = ClosedLoopRunner(render=False)
+    try:
+        run = runner.fly(Broken(), specs[0], keep=True, label=True)
+    finally:
+        runner.close()
+    assert run.holds == len(run.decisions) == run.metrics["steps"]
+    assert all(np.all(d.executed == 0) for d in run.decisions)
+    assert all(d.expert_chunk is not None and d.expert_chunk.shape == (8, 4) for d in run.decisions)

@@ -1,0 +1,118 @@
+"""Egocentric frame, target features and the residual-over-prior chunk (processing.py)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from cosfly_policy.interface import Window
+from cosfly_policy.models.cosfly_vla.configuration import ActionScales, ProcessingConfig
+from cosfly_policy.models.cosfly_vla.processing import (
+    ActionNormaliser,
+    PriorInputs,
+    chunk_to_model,
+    chunk_to_wire,
+    num_state_features,
+    state_features,
+)
+
+EGO = ProcessingConfig(egocentric=True, target_features=True, prior="pursuit")
+
+
+def _window(poses):
+    return Window(
+        frames=np.zeros((5, 360, 640, 3), np.uint8),
+        prompt="p",
+        poses=np.asarray(poses, float),
+        boxes=np.tile(np.array([400, 300, 420, 360], np.float32), (4, 1)),
+        visible=np.ones(4, bool),
+        stamp=4.0,
+    )
+
+
+def _rotate(poses, angle, about=(0.0, 0.0)):
+    c, s = math.cos(angle), math.sin(angle)
+    p = np.array(poses, float)
+    xy = p[:, :2] - about
+    p[:, :2] = np.stack([c * xy[:, 0] - s * xy[:, 1], s * xy[:, 0] + c * xy[:, 1]], 1) + about
+    p[:, 3] += angle
+    return p
+
+
+def test_residual_and_heading_frame_round_trip():
+    rng = np.random.default_rng(0)
+    chunk = rng.normal(0, 1, (8, 4)).astype(np.float32)
+    prior = PriorInputs(rng.normal(0, 1, (8, 4)), np.zeros(2), np.zeros(2), 0.0, True)
+    pose = np.array([3.0, -2.0, 12.0, 2.1])
+    norm = ActionNormaliser()
+    model = chunk_to_model(chunk, pose, EGO, prior, norm)
+    back = chunk_to_wire(model, pose, EGO, prior, norm)
+    np.testing.assert_allclose(back, chunk, atol=1e-5)
+    # A chunk equal to the prior is a zero residual; straight ahead is +x in the heading frame.
+    assert float(chunk_to_model(prior.chunk, pose, EGO, prior, norm).abs().max()) < 1e-6
+    ahead = np.zeros((8, 4))
+    ahead[:, :2] = [math.cos(2.1), math.sin(2.1)]
+    ego = chunk_to_model(ahead, pose, ProcessingConfig(egocentric=True), None, norm).numpy()
+    np.testing.assert_allclose(ego[:, :2], np.tile([1 / 5, 0], (8, 1)), atol=1e-6)
+
+
+def test_egocentric_state_rows_do_not_change_when_the_world_turns():
+    rng = np.random.default_rng(1)
+    poses = np.column_stack([rng.normal(0, 3, (5, 2)), np.full(5, 12.0), rng.uniform(-3, 3, 5)])
+    prior = PriorInputs(np.zeros((8, 4)), np.array([20.0, 5.0]), np.array([1.0, 0.3]), 1.5, True)
+    angle = 1.1
+    turned = _rotate(poses, angle)
+    c, s = math.cos(angle), math.sin(angle)
+    turned_prior = PriorInputs(
+        np.zeros((8, 4)),
+        np.array([c * 20.0 - s * 5.0, s * 20.0 + c * 5.0]),
+        np.array([c * 1.0 - s * 0.3, s * 1.0 + c * 0.3]),
+        1.5,
+        True,
+    )
+    a = state_features(_window(poses), ActionScales(), EGO, prior)
+    b = state_features(_window(turned), ActionScales(), EGO, turned_prior)
+    assert a.shape == (5, num_state_features(EGO))
+    np.testing.assert_allclose(a, b, atol=1e-5)
+    # In the map frame the same turn changes the rows: that is what egocentric removes.
+    map_cfg = ProcessingConfig(target_features=True)
+    assert not np.allclose(
+        state_features(_window(poses), ActionScales(), map_cfg, prior),
+        state_features(_window(turned), ActionScales(), map_cfg, turned_prior),
+        atol=1e-3,
+    )
+    # Target features sit on the current row only.
+    n = num_state_features(ProcessingConfig())
+    assert np.all(a[:-1, n:] == 0) and a[-1, -1] == 1.0
+
+
+def test_a_converted_v1_checkpoint_starts_as_its_prior(tmp_path):
+    from cosfly_policy.models.cosfly_vla.checkpoint import save_checkpoint
+    from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
+    from cosfly_policy.policies.pursuit import PursuitPolicy
+    from cosfly_policy.training.dagger import DaggerConfig, init_model
+    from cosfly_sim.env import TrackingEnv
+    from cosfly_sim.suites import load_suite
+
+    model = init_model("", DaggerConfig())
+    save_checkpoint(model, tmp_path / "ckpt")
+    policy = CosFlyVLAPolicy(checkpoint=tmp_path / "ckpt", flow_source="mean")
+    pursuit = PursuitPolicy()
+    spec = load_suite("seen-test").episodes[0]
+    env = TrackingEnv(render=True)
+    try:
+        frames = env.reset(spec)
+    finally:
+        env.close()
+    window = Window(
+        frames=np.stack([f.image for f in frames]),
+        prompt=spec.prompt,
+        poses=np.stack([f.uav_pose for f in frames]),
+        boxes=np.stack([f.truth.bbox for f in frames[:-1]]).astype(np.float32),
+        visible=np.array([f.truth.visible for f in frames[:-1]]),
+        stamp=frames[-1].stamp,
+    )
+    mine, theirs = policy.predict(window), pursuit.predict(window)
+    assert np.abs(theirs.chunk).max() > 0.5  # the prior does move
+    np.testing.assert_allclose(mine.chunk, theirs.chunk, atol=1e-4)
+    assert policy.config.processing.egocentric and policy.config.processing.prior == "pursuit"

@@ -1,0 +1,108 @@
+"""DAgger: the sample cache holds exactly what the model consumes; a round flies, labels,
+caches and trains; resumes skip finished work and refuse a changed config."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+FRAMES = 20  # 3 decision steps
+
+
+@pytest.fixture(scope="module")
+def short_suite(tmp_path_factory):
+    from cosfly_sim.env import TrackingEnv
+    from cosfly_sim.generation import sample_spec
+    from cosfly_sim.suites import SUITE_VERSION, Suite
+
+    env = TrackingEnv(render=False)
+    try:
+        specs = [sample_spec(env, "dagger-test", "downtown", 0, 4, planned_frames=FRAMES)]
+    finally:
+        env.close()
+    path = tmp_path_factory.mktemp("suite") / "dagger-test.json"
+    Suite("dagger-test", SUITE_VERSION, specs).save(path)
+    return path, specs
+
+
+def test_a_cached_sample_equals_process_window_on_live_frames(short_suite, tmp_path):
+    from cosfly_policy.models.cosfly_vla.checkpoint import save_checkpoint
+    from cosfly_policy.models.cosfly_vla.processing import make_targets, process_window
+    from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
+    from cosfly_policy.runner import ClosedLoopRunner
+    from cosfly_policy.training.dagger import (
+        DaggerConfig,
+        SampleCache,
+        init_model,
+        to_cached,
+        write_shard,
+    )
+
+    save_checkpoint(init_model("", DaggerConfig()), tmp_path / "ckpt")
+    policy = CosFlyVLAPolicy(checkpoint=tmp_path / "ckpt", flow_source="mean")
+    _, (spec,) = short_suite
+    runner = ClosedLoopRunner(render=True)
+    try:
+        run = runner.fly(policy, spec, keep=True, label=True)
+    finally:
+        runner.close()
+    cfg = policy.config
+    live = []
+    for d in run.decisions:
+        prior = d.prediction.extra["prior"]
+        live.append((process_window(d.window, cfg.processing, cfg.scales, prior), d))
+    samples = [to_cached(i, make_targets(d.expert_chunk, d.truth_box, d.truth_visible))
+               for i, d in live]  # fmt: skip
+    write_shard(tmp_path / "cache" / "round-0" / "shard-000", samples, [spec.prompt] * len(live))
+    cache = SampleCache(tmp_path / "cache")
+    assert len(cache) == len(live) == run.metrics["steps"]
+    inputs, targets = cache.batch(list(range(len(cache))))
+    for k, (ref, d) in enumerate(live):
+        # Pixels are stored as uint8: within half a grey level of the float path.
+        assert (inputs.frames[k] - ref.frames[0]).abs().max() <= 0.5 / 255 + 1e-6
+        assert torch.equal(inputs.crop[k], ref.crop[0])  # the crop is raw pixels
+        assert torch.equal(inputs.state[k], ref.state[0])
+        assert torch.equal(inputs.crop_box[k], ref.crop_box[0])
+        assert targets.visible[k] == float(d.truth_visible)
+    # The target features were filled in (the target is seen at the start).
+    assert inputs.state[:, -1, -1].eq(1.0).all()
+
+
+def test_a_corrupt_shard_is_named(tmp_path):
+    from cosfly_policy.training.dagger import SampleCache
+
+    shard = tmp_path / "round-0" / "shard-007-x"
+    shard.mkdir(parents=True)
+    (shard / "prompts.json").write_text("[]")
+    with pytest.raises(ValueError, match="shard-007-x"):
+        SampleCache(tmp_path)
+
+
+def test_a_round_flies_trains_and_resumes(short_suite, tmp_path):
+    from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint
+    from cosfly_policy.training.dagger import DaggerConfig, SampleCache, run
+
+    suite_path, _ = short_suite
+    cfg = DaggerConfig(suite=str(suite_path), rounds=1, episodes_per_round=1,
+                       steps_per_round=3, batch_size=2, workers=1)  # fmt: skip
+    out = tmp_path / "dagger"
+    ckpt = run(cfg, out)
+    done = json.loads((out / "round-0" / "done.json").read_text())
+    assert done["samples"] == len(SampleCache(out)) == FRAMES // 5 - 1
+    assert np.isfinite(done["act"]) and done["beta"] == cfg.beta0
+    trained = load_checkpoint(ckpt)
+    start = load_checkpoint(out / "round-init")
+    moved = sum(float((a - b).detach().abs().sum()) for a, b in
+                zip(trained.parameters(), start.parameters(), strict=True))  # fmt: skip
+    assert moved > 0.0
+    assert trained.metadata["stage"] == "dagger-0"
+    # A resume finds the round done; a different config is refused.
+    stamp = (out / "round-0" / "done.json").stat().st_mtime_ns
+    assert run(cfg, out) == ckpt
+    assert (out / "round-0" / "done.json").stat().st_mtime_ns == stamp
+    cfg.lr = 1.0
+    with pytest.raises(ValueError, match="different config"):
+        run(cfg, out)
