@@ -57,8 +57,10 @@ def test_overfit_drives_all_losses_down():
     after, err_after = evaluate()
     # Measured (150 steps): act 2.13 -> 1.36, box 1.97 -> 1.40, vis 0.97 -> 0.003,
     # lm 6.3 -> 0.73, sampled chunk error 0.83 -> 0.44. The flow and box terms fall more
-    # slowly: the spans must first learn to tell the four windows apart.
-    ratios = {"act": 0.75, "box": 0.8, "vis": 0.5, "lm": 0.5}
+    # slowly: the spans must first learn to tell the four windows apart. The box term is
+    # the most sensitive to the CPU's float kernels: 1.97 -> 1.63 on another 2-core machine
+    # of this kind with the same seed, so its bound is looser.
+    ratios = {"act": 0.75, "box": 0.88, "vis": 0.5, "lm": 0.5}
     for term, ratio in ratios.items():
         assert after[term] < ratio * before[term], (term, before[term], after[term])
     assert err_after < 0.65 * err_before, (err_before, err_after)

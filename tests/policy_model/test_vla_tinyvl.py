@@ -22,7 +22,9 @@ def test_spans_condition_on_the_think_block_and_the_context_does_not():
     a = model.backbone(model.backbone_inputs(inputs, ["target moving left behind the bus"]))
     b = model.backbone(model.backbone_inputs(inputs, ["target stopped near the tree"]))
     n = model.backbone.n_context  # everything before the prompt
-    assert torch.equal(a.hidden[:, :n], b.hidden[:, :n])  # causal: nothing looks ahead
+    # Causal: nothing looks ahead. Not bit-equal: the two sequences differ in length, and
+    # some CPUs' matmul kernels block (and so round) by the whole length.
+    assert torch.allclose(a.hidden[:, :n], b.hidden[:, :n], atol=1e-5)
     act_a = a.hidden[0, a.span_positions["act"][0]]
     act_b = b.hidden[0, b.span_positions["act"][0]]
     assert not torch.allclose(act_a, act_b, atol=1e-4)

@@ -2,9 +2,9 @@
 
 ``CosFlyVLA.forward`` draws the flow noise for the whole batch from one generator and
 averages over the local batch; under DDP that makes the loss depend on how the global batch
-is split. Here the same terms (eq. loss: rectified flow, L1 + GIoU, visibility BCE, the
-think-token LM loss masked off the meta-query positions) are computed from the model's own
-parts and losses.py, but
+is split. Here the model's own per-sample terms (``CosFlyVLA.sample_terms``: rectified
+flow, L1 + GIoU, visibility BCE; plus the think-token LM loss masked off the meta-query
+positions) are reduced differently:
 
 - the flow noise (x0, t) of each sample comes from a generator seeded by (seed, step,
   sample index), so it does not depend on which rank holds the sample;
@@ -22,7 +22,6 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from cosfly_policy.models.cosfly_vla.losses import box_loss, visibility_loss
 from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
 from cosfly_policy.models.cosfly_vla.processing import ModelInputs, Targets
 
@@ -74,16 +73,9 @@ def sft_loss(
     """Eq. (loss) for the local batch with global normalisation; returns the terms
     ({"total", "act", "box", "vis", "lm"}; "total" is what to backpropagate)."""
     dev = model.device
-    binputs = model.backbone_inputs(inputs, targets.think)
-    z, out = model.encode(binputs)
-    condition = model.action_expert.condition(z["act"])
-    x1, x0, t = targets.chunk.to(dev), x0.to(dev), t.to(dev)
-    tb = t.view(-1, 1, 1)
-    x_t = (1 - tb) * x0 + tb * x1
-    act = (model.action_expert.velocity(x_t, t, condition) - (x1 - x0)).pow(2).flatten(1).mean(1)
+    sample = model.sample_terms(inputs, targets, x0=x0, t=t)
+    act, box, vis, out = sample.act, sample.box, sample.vis, sample.out
     lam = model.config.loss
-    box = box_loss(model.box_head(z["box"]), targets.box.to(dev), lam.box_l1, lam.giou)
-    vis = visibility_loss(model.vis_head(z["vis"]), targets.visible.to(dev))
     w, valid = targets.weight.to(dev).float(), targets.box_valid.to(dev).float()
     nll, tokens = (
         think_token_nll(model, out) if lam.lm > 0 else (act.sum() * 0.0, act.new_zeros(()))

@@ -21,12 +21,18 @@ def flow_matching_loss(
     velocity: VelocityFn,
     x1: torch.Tensor,
     generator: torch.Generator | None = None,
+    x0: torch.Tensor | None = None,
+    t: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Per-sample rectified-flow loss || v(x_t, t) - (x1 - x0) ||^2 (mean over elements),
-    x_t = (1 - t) x0 + t x1, x0 ~ N(0, I), t ~ U[0, 1]. x1: (B, ...) -> (B,)."""
+    x_t = (1 - t) x0 + t x1, x0 ~ N(0, I), t ~ U[0, 1] (drawn from ``generator`` unless
+    given). x1: (B, ...) -> (B,)."""
     b = x1.shape[0]
-    x0 = torch.randn(x1.shape, generator=generator, dtype=x1.dtype, device=x1.device)
-    t = torch.rand((b,), generator=generator, dtype=x1.dtype, device=x1.device)
+    if x0 is None:
+        x0 = torch.randn(x1.shape, generator=generator, dtype=x1.dtype, device=x1.device)
+    if t is None:
+        t = torch.rand((b,), generator=generator, dtype=x1.dtype, device=x1.device)
+    x0, t = x0.to(x1.device, x1.dtype), t.to(x1.device, x1.dtype)
     tb = t.view(b, *([1] * (x1.dim() - 1)))
     x_t = (1 - tb) * x0 + tb * x1
     err = velocity(x_t, t) - (x1 - x0)

@@ -36,6 +36,18 @@ from cosfly_policy.models.cosfly_vla.processing import ActionNormaliser, ModelIn
 
 
 @dataclass
+class SampleTerms:
+    """Per-sample loss terms of a batch (B,) and the backbone pass they came from; the one
+    place the losses are derived (``forward`` reduces them locally, training/objective.py
+    reduces them globally under DDP)."""
+
+    act: torch.Tensor
+    box: torch.Tensor
+    vis: torch.Tensor
+    out: BackboneOutput
+
+
+@dataclass
 class ModelOutput:
     """Answers of a batch in model units."""
 
@@ -90,24 +102,46 @@ class CosFlyVLA(nn.Module):
         }
         return z, out
 
-    def forward(
-        self, inputs: ModelInputs, targets: Targets, generator: torch.Generator | None = None
-    ) -> LossOutput:
+    def sample_terms(
+        self,
+        inputs: ModelInputs,
+        targets: Targets,
+        generator: torch.Generator | None = None,
+        x0: torch.Tensor | None = None,
+        t: torch.Tensor | None = None,
+    ) -> SampleTerms:
+        """Per-sample flow, box and visibility losses. x0 (B, H_a, A) and t (B,) are the
+        flow noise and time (drawn from ``generator`` when not given)."""
         binputs = self.backbone_inputs(inputs, targets.think)
         z, out = self.encode(binputs)
         dev = self.device
         condition = self.action_expert.condition(z["act"])
         act = flow_matching_loss(
-            lambda x, t: self.action_expert.velocity(x, t, condition),
+            lambda x, tt: self.action_expert.velocity(x, tt, condition),
             targets.chunk.to(dev),
             generator,
+            x0=x0,
+            t=t,
         )
         lam = self.config.loss
         box = box_loss(self.box_head(z["box"]), targets.box.to(dev), lam.box_l1, lam.giou)
         vis = visibility_loss(self.vis_head(z["vis"]), targets.visible.to(dev))
+        return SampleTerms(act, box, vis, out)
+
+    def forward(
+        self,
+        inputs: ModelInputs,
+        targets: Targets,
+        generator: torch.Generator | None = None,
+        x0: torch.Tensor | None = None,
+        t: torch.Tensor | None = None,
+    ) -> LossOutput:
+        """The SFT loss of eq. (loss), averaged over this batch."""
+        terms = self.sample_terms(inputs, targets, generator, x0, t)
+        dev = self.device
         return total_loss(
-            act, box, targets.box_valid.to(dev), vis, targets.weight.to(dev),
-            self.think_lm_loss(out), self.config.loss,
+            terms.act, terms.box, targets.box_valid.to(dev), terms.vis, targets.weight.to(dev),
+            self.think_lm_loss(terms.out), self.config.loss,
         )  # fmt: skip
 
     def think_lm_loss(self, out: BackboneOutput) -> torch.Tensor:
