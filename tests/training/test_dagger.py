@@ -99,6 +99,17 @@ def test_a_round_flies_trains_and_resumes(short_suite, tmp_path):
                 zip(trained.parameters(), start.parameters(), strict=True))  # fmt: skip
     assert moved > 0.0
     assert trained.metadata["stage"] == "dagger-0"
+    # The wire records rebuild exactly the stored parameterisation, and another one
+    # (map frame, no prior) differs: that is what the ablations retrain on.
+    rows = list(range(done["samples"]))
+    stored_in, stored_t = SampleCache(out).batch(rows)
+    same_in, same_t = SampleCache(out, model_config=trained.config).batch(rows)
+    assert torch.allclose(same_in.state, stored_in.state, atol=1e-6)
+    assert torch.allclose(same_t.chunk, stored_t.chunk, atol=1e-5)
+    plain = DaggerConfig(egocentric=False, prior="none").model_config(trained.config)
+    other_in, other_t = SampleCache(out, model_config=plain).batch(rows)
+    assert not torch.allclose(other_t.chunk, stored_t.chunk, atol=1e-3)
+    assert other_in.state.shape == stored_in.state.shape
     # A resume finds the round done; a different config is refused.
     stamp = (out / "round-0" / "done.json").stat().st_mtime_ns
     assert run(cfg, out) == ckpt

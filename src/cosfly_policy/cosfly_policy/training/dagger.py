@@ -38,6 +38,7 @@ from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint, save_che
 from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
 from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
 from cosfly_policy.models.cosfly_vla.processing import (
+    ActionNormaliser,
     ModelInputs,
     Targets,
     chunk_to_model,
@@ -49,6 +50,9 @@ log = logging.getLogger("cosfly.dagger")
 
 PIXEL_ARRAYS = ("frames", "crop")
 FLOAT_ARRAYS = ("crop_box", "state", "chunk", "box", "box_valid", "visible")
+# Wire-unit inputs and labels, so that an ablation with another processing config
+# (no heading frame, no prior, no target features) retrains on the same decisions.
+RAW_ARRAYS = ("raw_poses", "raw_boxes", "raw_visible", "raw_expert", "raw_prior", "raw_target")
 
 
 @dataclass
@@ -92,6 +96,23 @@ def to_cached(inputs: ModelInputs, targets: Targets) -> dict[str, np.ndarray]:
     }
 
 
+def raw_fields(decision, prior) -> dict[str, np.ndarray]:
+    """The wire-unit record of one labelled decision (see RAW_ARRAYS)."""
+    w = decision.window
+    p = prior if prior is not None else None
+    target = np.zeros(6, np.float32)
+    if p is not None and p.seen:
+        target[:] = (*p.target, *p.velocity, p.hidden_s, 1.0)
+    return {
+        "raw_poses": np.asarray(w.poses, np.float32),
+        "raw_boxes": np.asarray(w.boxes, np.float32),
+        "raw_visible": np.asarray(w.visible, np.float32),
+        "raw_expert": np.asarray(decision.expert_chunk, np.float32),
+        "raw_prior": np.zeros((8, 4), np.float32) if p is None else p.chunk.astype(np.float32),
+        "raw_target": target,
+    }
+
+
 def _to_uint8(x: torch.Tensor) -> np.ndarray:
     return torch.round(x * 255.0).clamp_(0, 255).to(torch.uint8).numpy()
 
@@ -99,16 +120,22 @@ def _to_uint8(x: torch.Tensor) -> np.ndarray:
 def write_shard(path: Path, samples: list[dict[str, np.ndarray]], prompts: list[str]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.mkdir(parents=True, exist_ok=True)
-    for key in (*PIXEL_ARRAYS, *FLOAT_ARRAYS):
-        np.save(tmp / f"{key}.npy", np.stack([s[key] for s in samples]))
+    for key in (*PIXEL_ARRAYS, *FLOAT_ARRAYS, *RAW_ARRAYS):
+        if key in samples[0]:
+            np.save(tmp / f"{key}.npy", np.stack([s[key] for s in samples]))
     (tmp / "prompts.json").write_text(json.dumps(prompts))
     tmp.rename(path)  # a shard exists only once complete
 
 
 class SampleCache:
-    """Every shard under ``root`` (``*/shard-*``), memory-mapped."""
+    """Every shard under ``root`` (``*/shard-*``), memory-mapped.
 
-    def __init__(self, root: Path) -> None:
+    ``model_config``: rebuild the state rows and the action target from the shards' wire
+    records for this config (an ablation's parameterisation) instead of reading the
+    stored ones."""
+
+    def __init__(self, root: Path, model_config: CosFlyVLAConfig | None = None) -> None:
+        self.model_config = model_config
         self.shards = []
         for path in sorted(Path(root).glob("round-*/shard-*")):
             if path.name.endswith(".tmp"):
@@ -116,6 +143,11 @@ class SampleCache:
             try:
                 arrays = {k: np.load(path / f"{k}.npy", mmap_mode="r")
                           for k in (*PIXEL_ARRAYS, *FLOAT_ARRAYS)}  # fmt: skip
+                for k in RAW_ARRAYS:
+                    if (path / f"{k}.npy").exists():
+                        arrays[k] = np.load(path / f"{k}.npy", mmap_mode="r")
+                    elif model_config is not None:
+                        raise ValueError(f"no wire record {k}.npy to rebuild from")
                 prompts = json.loads((path / "prompts.json").read_text())
             except (OSError, ValueError) as exc:
                 raise ValueError(f"corrupt cache shard {path}: {exc}") from exc
@@ -135,22 +167,45 @@ class SampleCache:
         def stack(key):
             return torch.from_numpy(np.stack([self.shards[i][0][key][j] for i, j in picks]))
 
+        state, chunk = stack("state").float(), stack("chunk").float()
+        if self.model_config is not None:
+            state, chunk = self._rebuild(picks)
         inputs = ModelInputs(
             frames=stack("frames").float().mul_(1.0 / 255.0),
             crop=stack("crop").float().mul_(1.0 / 255.0),
             crop_box=stack("crop_box").float(),
-            state=stack("state").float(),
+            state=state,
             state_text=["" for _ in picks],
             prompt=[self.shards[i][1][j] for i, j in picks],
         )
         targets = Targets(
-            chunk=stack("chunk").float(),
+            chunk=chunk,
             box=stack("box").float(),
             box_valid=stack("box_valid").float().reshape(-1),
             visible=stack("visible").float().reshape(-1),
             weight=torch.ones(len(picks)),
         )
         return inputs, targets
+
+
+    def _rebuild(self, picks) -> tuple[torch.Tensor, torch.Tensor]:
+        from cosfly_policy.interface import Window
+        from cosfly_policy.models.cosfly_vla.processing import PriorInputs, state_features
+
+        cfg = self.model_config
+        states, chunks = [], []
+        for i, j in picks:
+            a = self.shards[i][0]
+            t = np.asarray(a["raw_target"][j], np.float64)
+            prior = PriorInputs(np.asarray(a["raw_prior"][j], np.float64), t[0:2], t[2:4],
+                                float(t[4]), bool(t[5]))  # fmt: skip
+            window = Window(frames=np.zeros(0), prompt="", poses=np.asarray(a["raw_poses"][j]),
+                            boxes=np.asarray(a["raw_boxes"][j]),
+                            visible=np.asarray(a["raw_visible"][j]) > 0.5)  # fmt: skip
+            states.append(state_features(window, cfg.scales, cfg.processing, prior))
+            chunks.append(chunk_to_model(a["raw_expert"][j], window.poses[-1], cfg.processing,
+                                         prior, ActionNormaliser(cfg.scales.as_tuple())))  # fmt: skip
+        return torch.from_numpy(np.stack(states)), torch.stack(chunks).float()
 
 
 # --- rounds ------------------------------------------------------------------------------
@@ -206,7 +261,7 @@ def collect_episode(args: tuple) -> tuple[str, int, int]:
         targets.chunk = chunk_to_model(
             d.expert_chunk, d.window.poses[-1], cfg.processing, prior, policy.model.normaliser
         ).unsqueeze(0)
-        samples.append(to_cached(inputs, targets))
+        samples.append(to_cached(inputs, targets) | raw_fields(d, prior))
         prompts.append(d.window.prompt)
     if samples:
         write_shard(Path(shard), samples, prompts)
@@ -299,6 +354,25 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
     return ckpt
 
 
+def retrain(cfg: DaggerConfig, cache_dir: Path, out: Path) -> Path:
+    """An ablation on another run's decisions: the same init and step budget
+    (rounds x steps_per_round), this config's parameterisation, no new flights."""
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = out / "checkpoint"
+    if (ckpt / "config.json").exists():
+        return ckpt
+    model = init_model(cfg.init_from, cfg)
+    cache = SampleCache(cache_dir, model_config=model.config)
+    budget = DaggerConfig(**{**asdict(cfg), "steps_per_round": cfg.rounds * cfg.steps_per_round})
+    log.info("retrain: %d steps on %d cached decisions of %s", budget.steps_per_round,
+             len(cache), cache_dir)  # fmt: skip
+    stats = train_round(model, cache, budget, 0)
+    save_checkpoint(model, ckpt, {"stage": "dagger-retrain", "flow_source": "mean", **stats})
+    (out / "retrain.json").write_text(json.dumps({"cache": str(cache_dir), **asdict(cfg),
+                                                  **stats}, indent=1))  # fmt: skip
+    return ckpt
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="cosfly-train dagger",
@@ -306,6 +380,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", required=True, help="run folder (cache shards, checkpoints)")
     p.add_argument("--export", default=None, help="copy the final checkpoint here")
+    p.add_argument("--cache-from", default=None,
+                   help="ablation: retrain on this run's cached decisions, fly nothing")  # fmt: skip
     defaults = DaggerConfig()
     for name, value in asdict(defaults).items():
         kind = type(value)
@@ -322,8 +398,12 @@ def main(argv: list[str] | None = None) -> int:
     args = vars(build_parser().parse_args(argv))
     out = Path(args.pop("out"))
     export = args.pop("export")
+    cache_from = args.pop("cache_from")
     try:
-        ckpt = run(DaggerConfig(**args), out)
+        if cache_from:
+            ckpt = retrain(DaggerConfig(**args), Path(cache_from), out)
+        else:
+            ckpt = run(DaggerConfig(**args), out)
     except ValueError as exc:
         print(f"cosfly-train dagger: error: {exc}", file=sys.stderr)
         return 2
