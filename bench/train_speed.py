@@ -79,6 +79,10 @@ def main() -> int:
         stages[stage] = {"samples_per_s": round(statistics.median(rates), 2),
                          "wall_s": round(time.perf_counter() - t0, 2)}  # fmt: skip
 
+    stages["cached"] = cached_speed(work, args)
+    natural = stages["sft-natural"]["samples_per_s"]
+    stages["cached"]["vs_sft_natural"] = round(stages["cached"]["samples_per_s"] / natural, 2)
+
     result = {
         "machine_cores": torch.get_num_threads() if args.threads <= 0 else args.threads,
         "data": {
@@ -104,6 +108,53 @@ def main() -> int:
     else:
         print(json.dumps(result, indent=2))
     return 0
+
+
+def cached_speed(work: Path, args) -> dict:
+    """The DAgger trainer (training/dagger.py) on the same windows, processed once into
+    the memory-mapped sample cache: what a step costs without decoding or processing."""
+    from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
+    from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
+    from cosfly_policy.training.dagger import (
+        DaggerConfig,
+        SampleCache,
+        to_cached,
+        train_round,
+        write_shard,
+    )
+    from cosfly_policy.training.dataset import SampleDataset
+
+    config = CosFlyVLAConfig.tiny() if args.model == "tiny" else CosFlyVLAConfig()
+    data = SampleDataset(work / "data", [work / "data" / "samples" / "sft.jsonl"], "sft", config)
+    n = min(len(data), 64)
+    t0 = time.perf_counter()
+    inputs, targets, _ = data.load(range(n))
+    samples = []
+    for i in range(n):
+        one = type(inputs)(inputs.frames[i : i + 1], inputs.crop[i : i + 1],
+                           inputs.crop_box[i : i + 1], inputs.state[i : i + 1],
+                           inputs.state_text[i : i + 1], inputs.prompt[i : i + 1])  # fmt: skip
+        tgt = type(targets)(targets.chunk[i : i + 1], targets.box[i : i + 1],
+                            targets.box_valid[i : i + 1], targets.visible[i : i + 1],
+                            targets.weight[i : i + 1])  # fmt: skip
+        samples.append(to_cached(one, tgt))
+    write_shard(work / "cache" / "round-0" / "shard-000", samples, list(inputs.prompt))
+    build_s = time.perf_counter() - t0
+    cache = SampleCache(work / "cache")
+    cfg = DaggerConfig(steps_per_round=args.steps + 1, batch_size=args.batch)
+    model = CosFlyVLA(config)
+    t0 = time.perf_counter()
+    warm = DaggerConfig(steps_per_round=1, batch_size=args.batch)
+    train_round(model, cache, warm, 0)  # one-off costs
+    t0 = time.perf_counter()
+    train_round(model, cache, cfg, 1)
+    wall = time.perf_counter() - t0
+    return {
+        "samples_per_s": round(cfg.steps_per_round * args.batch / wall, 2),
+        "wall_s": round(wall, 2),
+        "cache_build_s_per_sample": round(build_s / n, 4),
+        "trains": "the whole model (sft-natural adapts only the top blocks and heads)",
+    }
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from cosfly_policy.interface import Window
 from cosfly_policy.models.cosfly_vla.configuration import ActionScales, ProcessingConfig
 from cosfly_policy.models.cosfly_vla.processing import (
@@ -86,18 +87,17 @@ def test_egocentric_state_rows_do_not_change_when_the_world_turns():
     assert np.all(a[:-1, n:] == 0) and a[-1, -1] == 1.0
 
 
-def test_a_converted_v1_checkpoint_starts_as_its_prior(tmp_path):
-    from cosfly_policy.models.cosfly_vla.checkpoint import save_checkpoint
-    from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
-    from cosfly_policy.policies.pursuit import PursuitPolicy
-    from cosfly_policy.training.dagger import DaggerConfig, init_model
+@pytest.fixture(scope="module")
+def converted(tmp_path_factory):
+    """A v1 checkpoint carried over to the prior layout, and a live first window."""
     from cosfly_sim.env import TrackingEnv
     from cosfly_sim.suites import load_suite
 
-    model = init_model("", DaggerConfig())
-    save_checkpoint(model, tmp_path / "ckpt")
-    policy = CosFlyVLAPolicy(checkpoint=tmp_path / "ckpt", flow_source="mean")
-    pursuit = PursuitPolicy()
+    from cosfly_policy.models.cosfly_vla.checkpoint import save_checkpoint
+    from cosfly_policy.training.dagger import DaggerConfig, init_model
+
+    path = tmp_path_factory.mktemp("ckpt") / "converted"
+    save_checkpoint(init_model("", DaggerConfig()), path)
     spec = load_suite("seen-test").episodes[0]
     env = TrackingEnv(render=True)
     try:
@@ -112,7 +112,35 @@ def test_a_converted_v1_checkpoint_starts_as_its_prior(tmp_path):
         visible=np.array([f.truth.visible for f in frames[:-1]]),
         stamp=frames[-1].stamp,
     )
-    mine, theirs = policy.predict(window), pursuit.predict(window)
+    return path, window
+
+
+def test_a_converted_v1_checkpoint_starts_as_its_prior(converted):
+    from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
+    from cosfly_policy.policies.pursuit import PursuitPolicy
+
+    path, window = converted
+    policy = CosFlyVLAPolicy(checkpoint=path, flow_source="mean")
+    mine, theirs = policy.predict(window), PursuitPolicy().predict(window)
     assert np.abs(theirs.chunk).max() > 0.5  # the prior does move
     np.testing.assert_allclose(mine.chunk, theirs.chunk, atol=1e-4)
     assert policy.config.processing.egocentric and policy.config.processing.prior == "pursuit"
+
+
+def test_the_rl_actor_converts_actions_around_the_observed_prior(converted):
+    import torch
+
+    from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
+    from cosfly_policy.policies.pursuit import PursuitPolicy
+    from cosfly_policy.rl.actor import VLAActor
+
+    path, window = converted
+    actor = VLAActor(CosFlyVLAPolicy(checkpoint=path, flow_source="mean"))
+    seen = actor.observe(window)
+    prior = PursuitPolicy().predict(window).chunk
+    # The flow mean is the zero residual: the actor serves the prior, as the policy does.
+    mean = actor.mean(seen.cond.unsqueeze(0))[0]
+    np.testing.assert_allclose(actor.to_wire(mean), prior, atol=1e-4)
+    chunk = prior + np.random.default_rng(0).normal(0, 0.5, prior.shape).astype(np.float32)
+    np.testing.assert_allclose(actor.to_wire(actor.to_model(chunk)), chunk, atol=1e-4)
+    assert torch.allclose(actor.to_model(prior), torch.zeros(8, 4), atol=1e-5)

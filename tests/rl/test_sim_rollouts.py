@@ -86,7 +86,7 @@ def test_one_group_in_the_simulator_trains_only_the_action_expert(spec, tmp_path
 
     a, b = (CosFlyVLAPolicy(tmp_path / "model", seed=s) for s in (0, 1))
     assert a.flow_source == "mean" and CosFlyVLAPolicy(tmp_path / "model", flow_source="noise")
-    window = pool.worker.env._window()
+    window = pool.worker.env.loop.window()
     assert np.array_equal(a.predict(window).chunk, b.predict(window).chunk)
 
 

@@ -129,6 +129,56 @@ class ClosedLoopRunner:
             stamp=float(recent[-1].stamp),
         )
 
+    # -- one decision at a time (RL rollouts drive the loop themselves) ----------------
+    def start(self, spec) -> Window:
+        """Reset the episode; the first decision's window."""
+        self.spec = spec
+        self.frames = list(self.env.reset(spec))
+        self.controller.reset()
+        self.last: Prediction | None = None
+        self.holds = 0
+        return self.window()
+
+    def window(self) -> Window:
+        return self._window(self.frames, self.spec.prompt, self.last)
+
+    @property
+    def done(self) -> bool:
+        return self.env.done
+
+    def act(self, chunk: np.ndarray | None, prediction: Prediction | None = None):
+        """Fly one decision step: the clamped first delta of ``chunk``, or a hold for None.
+        ``prediction`` is what predicted-history windows feed back. -> the ControlStep."""
+        if chunk is None:
+            self.holds += 1
+            control = self.controller.hold()
+        else:
+            control = self.controller.step(chunk)
+            if control.hold:
+                self.holds += 1
+        if prediction is not None:
+            self.last = prediction
+        self.frames.extend(self.env.step(control.executed).frames)
+        return control
+
+    def metrics(self) -> dict:
+        """The episode's closed-loop metrics (cosfly_eval.metrics, as the bag evaluator)."""
+        from cosfly_eval.metrics import EpisodeSeries, evaluate_series
+
+        truths = [f.truth for f in self.frames]
+        series = EpisodeSeries(
+            visible=np.array([t.visible for t in truths], bool),
+            vis_frac=np.array([t.vis_frac for t in truths], float),
+            distance=np.array([t.distance for t in truths], float),
+            uav_xyz=np.stack([f.uav_pose[:3] for f in self.frames]),
+            expert_xyz=self.env.expert_path()[:, :3],
+            planned_frames=self.spec.planned_frames,
+            steps=self.env.step_index,
+            collision=bool(self.env.collided_with),
+        )
+        return evaluate_series(series).to_dict()
+
+    # -- a whole episode -----------------------------------------------------------------
     def fly(
         self,
         policy: Policy,
@@ -143,17 +193,11 @@ class ClosedLoopRunner:
         """Fly one episode. label: compute the expert's chunk at every visited step;
         expert_prob: chance that the expert, not the policy, flies a step (DAgger's beta;
         needs rng); keep: return the decisions (windows included) for aggregation."""
-        from cosfly_eval.metrics import EpisodeSeries, evaluate_series
-
         env = self.env
-        frames = list(env.reset(spec))
+        window = self.start(spec)
         policy.reset()
-        self.controller.reset()
         decisions: list[Decision] = []
-        holds = 0
-        last: Prediction | None = None
         while not env.done:
-            window = self._window(frames, spec.prompt, last)
             try:
                 pred = policy.predict(window)
                 if not isinstance(pred, Prediction) or not pred.is_finite():
@@ -162,44 +206,27 @@ class ClosedLoopRunner:
                 pred = None
             expert = env.expert_chunk() if (label or expert_prob > 0.0) else None
             by_expert = bool(expert_prob > 0.0 and rng is not None and rng.random() < expert_prob)
+            truth = self.frames[-1].truth
             if by_expert:
-                control = self.controller.step(expert)
-            elif pred is None:
-                holds += 1
-                control = self.controller.hold()
+                control = self.act(expert, pred)
             else:
-                control = self.controller.step(pred.chunk)
-                if control.hold:
-                    holds += 1
-            if pred is not None:
-                last = pred
+                control = self.act(None if pred is None else pred.chunk, pred)
             if keep:
-                truth = frames[-1].truth
                 decisions.append(
                     Decision(window, pred or Prediction.hold("failed"), control.executed,
                              expert, by_expert, np.asarray(truth.bbox, np.float32),
                              bool(truth.visible))
                 )  # fmt: skip
-            frames.extend(env.step(control.executed).frames)
             if on_step is not None:
                 on_step(env.step_index)
-        truths = [f.truth for f in frames]
-        series = EpisodeSeries(
-            visible=np.array([t.visible for t in truths], bool),
-            vis_frac=np.array([t.vis_frac for t in truths], float),
-            distance=np.array([t.distance for t in truths], float),
-            uav_xyz=np.stack([f.uav_pose[:3] for f in frames]),
-            expert_xyz=env.expert_path()[:, :3],
-            planned_frames=spec.planned_frames,
-            steps=env.step_index,
-            collision=bool(env.collided_with),
-        )
+            if not env.done:
+                window = self.window()
         return EpisodeRun(
             episode_id=spec.episode_id,
             suite=spec.suite,
             difficulty=spec.difficulty,
-            metrics=evaluate_series(series).to_dict(),
-            holds=holds,
+            metrics=self.metrics(),
+            holds=self.holds,
             collided_with=env.collided_with,
             decisions=decisions,
         )

@@ -81,13 +81,19 @@ class VLAActor:
         for name, p in self.model.named_parameters():
             p.requires_grad_(name.startswith("action_expert."))
         self.version = getattr(policy, "rl_version", 0)
+        self._pose, self._prior = None, None
 
     @torch.no_grad()
     def observe(self, window: Window) -> Observed:
+        """Encode one decision. It also fixes the frame (heading) and the prior that
+        ``to_wire`` / ``to_model`` use until the next ``observe``: a rollout converts the
+        actions of the decision it just observed."""
         from cosfly_policy.models.cosfly_vla.processing import process_window
 
         cfg = self.model.config
-        inputs = process_window(window, cfg.processing, cfg.scales)
+        self._prior = self.policy.prior_inputs(window)
+        self._pose = np.asarray(window.poses[-1], np.float64)
+        inputs = process_window(window, cfg.processing, cfg.scales, self._prior)
         z, _ = self.model.encode(self.model.backbone_inputs(inputs))
         box = self.model.box_head(z["box"])[0].cpu().numpy() * BOX_GRID
         return Observed(cond=z["act"][0].detach().float().cpu(), box=box.astype(np.float32))
@@ -104,10 +110,20 @@ class VLAActor:
         return euler_sample(lambda x, t: expert.velocity(x, t, condition), x0, self.flow_steps)
 
     def to_wire(self, chunk: torch.Tensor) -> np.ndarray:
-        return self.model.normaliser.to_wire(chunk)
+        from cosfly_policy.models.cosfly_vla.processing import chunk_to_wire
+
+        if self._pose is None:
+            return self.model.normaliser.to_wire(chunk)
+        cfg = self.model.config.processing
+        return chunk_to_wire(chunk, self._pose, cfg, self._prior, self.model.normaliser)
 
     def to_model(self, chunk: np.ndarray) -> torch.Tensor:
-        return self.model.normaliser.to_model(chunk)
+        from cosfly_policy.models.cosfly_vla.processing import chunk_to_model
+
+        if self._pose is None:
+            return self.model.normaliser.to_model(chunk)
+        cfg = self.model.config.processing
+        return chunk_to_model(chunk, self._pose, cfg, self._prior, self.model.normaliser)
 
     def trainable(self) -> nn.Module:
         return self.model.action_expert

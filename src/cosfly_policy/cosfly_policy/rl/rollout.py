@@ -8,11 +8,12 @@ simulator's privileged expert chunks from the states it reaches; its log-probabi
 under the current policy are computed at update time (trainer.py), since it was not
 sampled from any policy version.
 
-``SimRolloutEnv`` is the closed loop around ``cosfly_sim.env.TrackingEnv``: it assembles
-the 5-frame ``Window`` as the tracker does, with the ground-truth box / visibility history
-(paper: "the box/visibility history used for evaluation remains ground truth"), executes
-the first delta of the clamped chunk (receding horizon, controller.py) and scores each
-step with ``egfpo.step_reward``.
+``SimRolloutEnv`` is the closed loop around ``cosfly_sim.env.TrackingEnv`` through the
+shared in-process runner (runner.py): it assembles the 5-frame ``Window`` as the tracker
+does, with the ground-truth box / visibility history (paper: "the box/visibility history
+used for evaluation remains ground truth"), executes the first delta of the clamped chunk
+(receding horizon, controller.py), scores each step with ``egfpo.step_reward`` and the
+episode's success with the bag evaluator's metric code.
 """
 
 from __future__ import annotations
@@ -22,9 +23,7 @@ from typing import Any, Protocol
 
 import numpy as np
 import torch
-from cosfly_sim.limits import HISTORY_FRAMES
 
-from cosfly_policy.controller import RecedingHorizonController
 from cosfly_policy.interface import Window
 from cosfly_policy.rl.actor import RLActor
 from cosfly_policy.rl.egfpo import RewardConfig, box_iou, gaussian_log_prob, step_reward
@@ -166,7 +165,8 @@ def run_rollout(env: RolloutEnv, actor: RLActor, task: RolloutTask) -> Trajector
 
 
 class SimRolloutEnv:
-    """The closed loop on TrackingEnv (see the module docstring).
+    """The closed loop on TrackingEnv for RL: the shared in-process runner (runner.py),
+    driven one decision at a time, with each step scored by ``egfpo.step_reward``.
 
     planned_frames: overrides the spec's episode length (short RL episodes), or None.
     """
@@ -178,16 +178,19 @@ class SimRolloutEnv:
         planned_frames: int | None = None,
         seed_offset: int = 0,
     ) -> None:
-        from cosfly_sim.env import TrackingEnv
+        from cosfly_policy.runner import ClosedLoopRunner
 
         self.reward_cfg = reward or RewardConfig()
         self.planned_frames = planned_frames
-        self.env = TrackingEnv(render=render, seed_offset=seed_offset)
-        self.controller = RecedingHorizonController()
-        self.frames: list = []
+        self.loop = ClosedLoopRunner(render=render, seed_offset=seed_offset)
+        self.env = self.loop.env
+
+    @property
+    def frames(self) -> list:
+        return self.loop.frames
 
     def close(self) -> None:
-        self.env.close()
+        self.loop.close()
 
     def reset(self, task: RolloutTask) -> Window:
         spec = task.spec
@@ -200,22 +203,9 @@ class SimRolloutEnv:
             spec = type(spec).from_dict({**spec.to_dict(), "planned_frames": n,
                                          "expert_path": short})  # fmt: skip
         self.spec = spec
-        self.controller.reset()
-        self.frames = list(self.env.reset(spec))
+        window = self.loop.start(spec)
         self.last_distance = self.frames[-1].truth.distance
-        return self._window()
-
-    def _window(self) -> Window:
-        recent = self.frames[-HISTORY_FRAMES:]
-        return Window(
-            frames=np.stack([f.image for f in recent]),
-            prompt=self.spec.prompt,
-            poses=np.stack([f.uav_pose for f in recent]),
-            boxes=np.stack([f.truth.bbox for f in recent[:-1]]).astype(np.float32),
-            visible=np.array([f.truth.visible for f in recent[:-1]], bool),
-            step=self.env.step_index,
-            stamp=recent[-1].stamp,
-        )
+        return window
 
     def expert_chunk(self) -> np.ndarray:
         return self.env.expert_chunk()
@@ -223,22 +213,14 @@ class SimRolloutEnv:
     def step(self, chunk: np.ndarray, box: np.ndarray | None) -> EnvStep:
         truth_box = self.frames[-1].truth.bbox  # the frame the box was predicted for
         iou = 0.0 if box is None else float(box_iou(box, truth_box))
-        control = self.controller.step(chunk)
-        result = self.env.step(control.executed)
-        self.frames.extend(result.frames)
-        if result.frames:
-            self.last_distance = result.frames[-1].truth.distance
-        done = bool(result.done)
-        success = done and not result.collision and self._success()
-        reward = float(
-            step_reward(self.last_distance, iou, result.collision, success, self.reward_cfg)
-        )
-        obs = None if done else self._window()
+        before = len(self.frames)
+        self.loop.act(chunk)
+        if len(self.frames) > before:
+            self.last_distance = self.frames[-1].truth.distance
+        done = self.loop.done
+        collision = bool(self.env.collided_with)
+        success = done and not collision and bool(self.loop.metrics()["sr"])
+        reward = float(step_reward(self.last_distance, iou, collision, success, self.reward_cfg))
+        obs = None if done else self.loop.window()
         info = {"distance": float(self.last_distance), "iou": iou}
-        return EnvStep(obs, reward, done, success, bool(result.collision), info)
-
-    def _success(self) -> bool:
-        from cosfly_eval.metrics import success  # the one SR definition (DESIGN.md 2)
-
-        visible = np.array([f.truth.visible for f in self.frames], bool)
-        return success(visible, self.spec.planned_frames, bool(self.env.collided_with))
+        return EnvStep(obs, reward, done, success, collision, info)

@@ -187,7 +187,6 @@ class SampleCache:
         )
         return inputs, targets
 
-
     def _rebuild(self, picks) -> tuple[torch.Tensor, torch.Tensor]:
         from cosfly_policy.interface import Window
         from cosfly_policy.models.cosfly_vla.processing import PriorInputs, state_features
