@@ -90,11 +90,10 @@ def test_egocentric_state_rows_do_not_change_when_the_world_turns():
 @pytest.fixture(scope="module")
 def converted(tmp_path_factory):
     """A v1 checkpoint carried over to the prior layout, and a live first window."""
-    from cosfly_sim.env import TrackingEnv
-    from cosfly_sim.suites import load_suite
-
     from cosfly_policy.models.cosfly_vla.checkpoint import save_checkpoint
     from cosfly_policy.training.dagger import DaggerConfig, init_model
+    from cosfly_sim.env import TrackingEnv
+    from cosfly_sim.suites import load_suite
 
     path = tmp_path_factory.mktemp("ckpt") / "converted"
     save_checkpoint(init_model("", DaggerConfig()), path)
@@ -129,7 +128,6 @@ def test_a_converted_v1_checkpoint_starts_as_its_prior(converted):
 
 def test_the_rl_actor_converts_actions_around_the_observed_prior(converted):
     import torch
-
     from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
     from cosfly_policy.policies.pursuit import PursuitPolicy
     from cosfly_policy.rl.actor import VLAActor
