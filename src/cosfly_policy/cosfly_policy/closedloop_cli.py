@@ -32,8 +32,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--history", default="truth", choices=("truth", "predicted"))
     p.add_argument("--no-render", action="store_true",
                    help="skip the camera (only for policies that never read pixels)")  # fmt: skip
+    p.add_argument("--pursuit", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a PursuitConfig field (policy pursuit; repeatable)")  # fmt: skip
     p.add_argument("--json", default=None, help="write the per-episode rows and summary here")
     p.add_argument("--quiet", action="store_true", help="no per-episode lines")
+    p.add_argument("--episode-ids", default="", help="comma-separated ids instead of --episodes")
+    p.add_argument("--print-ids", action="store_true",
+                   help="print the selected episode ids (comma-separated) and exit")  # fmt: skip
     return p
 
 
@@ -45,9 +50,15 @@ def main(argv: list[str] | None = None) -> int:
 
     suite = load_suite(args.suite)
     specs = suite.split(args.split) if args.split else suite.episodes
-    specs = evenly_spaced(specs, args.episodes)
+    if args.episode_ids:
+        specs = [suite.get(i.strip()) for i in args.episode_ids.split(",") if i.strip()]
+    else:
+        specs = evenly_spaced(specs, args.episodes)
+    if args.print_ids:
+        print(",".join(s.episode_id for s in specs))
+        return 0
     runner = ClosedLoopRunner(render=not args.no_render, history=args.history)
-    policy = make(args.policy, args.checkpoint, runner)
+    policy = make(args.policy, args.checkpoint, runner, args.pursuit)
     runs = []
     t0 = time.monotonic()
     try:
@@ -76,11 +87,23 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def make(name: str, checkpoint: str | None, runner):
+def make(name: str, checkpoint: str | None, runner, pursuit: list[str] = ()):
     if name == "expert":
         return runner.expert_policy()
     from cosfly_policy.policies import make_policy
 
+    if name == "pursuit" and pursuit:
+        import dataclasses
+
+        from cosfly_policy.policies.pursuit import PursuitConfig
+
+        cfg = PursuitConfig()
+        for item in pursuit:
+            key, _, value = item.partition("=")
+            if key not in {f.name for f in dataclasses.fields(cfg)}:
+                raise SystemExit(f"--pursuit: no field {key!r} in PursuitConfig")
+            setattr(cfg, key, type(getattr(cfg, key))(value))
+        return make_policy(name, pursuit_config=cfg)
     return make_policy(name, checkpoint=checkpoint)
 
 

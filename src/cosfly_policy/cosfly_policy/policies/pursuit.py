@@ -47,6 +47,7 @@ class PursuitConfig:
     gain: float = 0.8  # fraction of the way to the goal per step (momentum does the rest)
     altitude_gain: float = 0.5
     altitude_m: float = 0.0  # flight altitude; 0 = where the stand-off puts the target mid-image
+    lost_climb_m: float = 0.0  # lost: climb this far above the cruise altitude (over canopies)
     lateral_m: float = 0.0  # most the start's sideways offset from the trail is kept (road side)
     camera_pitch: float = DEFAULT_CAMERA.pitch
 
@@ -120,31 +121,44 @@ class PursuitPrior:
     def goal(self, target_xy: np.ndarray, trail: list[np.ndarray], horiz: float) -> np.ndarray:
         """The point on the trail (walked back from ``target_xy``) ``horiz`` metres behind
         it along the trail, or the farthest one from which the chord to the target stays
-        within the corridor."""
-        pts = [target_xy, *reversed(trail)]
-        best = pts[0]
-        walked = 0.0
-        for a, b in zip(pts[:-1], pts[1:], strict=False):
-            seg = float(np.linalg.norm(b - a))
-            if seg < 1e-6:
-                continue
-            for frac in (0.25, 0.5, 0.75, 1.0):
-                p = a + frac * (b - a)
-                if walked + frac * seg > horiz or np.linalg.norm(p - target_xy) > horiz:
-                    return best
-                if not self._chord_in_corridor(p, target_xy, pts):
-                    return best
-                best = p
-            walked += seg
-        return best
+        within the corridor. Candidates are the quarter points of each trail segment, in
+        order; the first that fails ends the walk (vectorised: one decision costs < 1 ms)."""
+        pts = np.asarray([target_xy, *reversed(trail)], np.float64)
+        if len(pts) < 2:
+            return np.asarray(target_xy, np.float64)
+        a, b = pts[:-1], pts[1:]
+        seg = np.linalg.norm(b - a, axis=1)
+        keep = seg >= 1e-6
+        a, b, seg = a[keep], b[keep], seg[keep]
+        walked = np.concatenate([[0.0], np.cumsum(seg)[:-1]])
+        within = walked <= horiz  # later segments start beyond the stand-off
+        a, b, seg, walked = a[within], b[within], seg[within], walked[within]
+        if len(a) == 0:
+            return np.asarray(target_xy, np.float64)
+        fracs = np.array([0.25, 0.5, 0.75, 1.0])
+        cand = (a[:, None, :] + fracs[None, :, None] * (b - a)[:, None, :]).reshape(-1, 2)
+        along = (walked[:, None] + fracs[None, :] * seg[:, None]).reshape(-1)
+        ok = (along <= horiz) & (np.linalg.norm(cand - target_xy, axis=1) <= horiz)
+        cheap_fail = np.flatnonzero(~ok)
+        first = int(cheap_fail[0]) if cheap_fail.size else len(cand)
+        inside = self._chords_in_corridor(cand[:first], np.asarray(target_xy, np.float64), pts)
+        corridor_fail = np.flatnonzero(~inside)
+        if corridor_fail.size:
+            first = int(corridor_fail[0])
+        return cand[first - 1] if first > 0 else np.asarray(target_xy, np.float64)
 
-    def _chord_in_corridor(self, p: np.ndarray, target: np.ndarray, pts: list) -> bool:
-        poly = np.asarray(pts)
-        for s in np.linspace(0.1, 0.9, 5):
-            q = p + s * (target - p)
-            if _distance_to_polyline(q, poly) > self.config.corridor_m:
-                return False
-        return True
+    def _chords_in_corridor(self, cand: np.ndarray, target: np.ndarray, poly: np.ndarray):
+        """(N,) whether each candidate -> target chord stays within the corridor."""
+        s = np.linspace(0.1, 0.9, 5)
+        q = cand[:, None, :] + s[None, :, None] * (target - cand)[:, None, :]  # (N, 5, 2)
+        qx, qy = q[..., 0:1], q[..., 1:2]  # (N, 5, 1) against (S,) segments
+        ax, ay = poly[:-1, 0], poly[:-1, 1]
+        abx, aby = poly[1:, 0] - ax, poly[1:, 1] - ay
+        denom = np.maximum(abx * abx + aby * aby, 1e-9)
+        t = np.clip(((qx - ax) * abx + (qy - ay) * aby) / denom, 0.0, 1.0)  # (N, 5, S)
+        dx, dy = ax + t * abx - qx, ay + t * aby - qy
+        dist2 = (dx * dx + dy * dy).min(-1)  # (N, 5)
+        return (dist2 <= self.config.corridor_m**2).all(1)
 
     def _side_offset(self, goal: np.ndarray, target: np.ndarray) -> np.ndarray:
         """The kept sideways offset, left of the goal -> target direction."""
@@ -168,6 +182,8 @@ class PursuitPrior:
         z_goal = c.altitude_m or TARGET_CENTRE_Z + c.standoff_m * math.sin(c.camera_pitch)
         horiz = math.sqrt(max(c.standoff_m**2 - (z_goal - TARGET_CENTRE_Z) ** 2, 1.0))
         lost = hidden > STEP_DT  # no visible frame in this window
+        if lost:
+            z_goal += c.lost_climb_m
         last_seen = self._servo.track.xy
         lim = UAV_LIMITS
         for k in range(ACTION_HORIZON):
@@ -193,19 +209,6 @@ class PursuitPrior:
             out[k] = (move[0], move[1], dz, dyaw)
             uav = uav + out[k]
         return out
-
-
-def _distance_to_polyline(q: np.ndarray, poly: np.ndarray) -> float:
-    a, b = poly[:-1], poly[1:]
-    ab = b - a
-    denom = np.maximum((ab**2).sum(1), 1e-9)
-    t = np.clip(((q - a) * ab).sum(1) / denom, 0.0, 1.0)
-    proj = a + t[:, None] * ab
-    return (
-        float(np.min(np.linalg.norm(proj - q, axis=1)))
-        if len(poly) > 1
-        else float(np.linalg.norm(q - poly[0]))
-    )
 
 
 class PursuitPolicy:

@@ -57,7 +57,7 @@ RAW_ARRAYS = ("raw_poses", "raw_boxes", "raw_visible", "raw_expert", "raw_prior"
 
 @dataclass
 class DaggerConfig:
-    init_from: str = ""  # checkpoint to start from ("" = the shipped default)
+    init_from: str = ""  # checkpoint to start from ("" = the shipped v1 SFT, checkpoints/sft-v1)
     suite: str = "train"
     rounds: int = 2
     episodes_per_round: int = 16
@@ -208,12 +208,22 @@ class SampleCache:
 
 
 # --- rounds ------------------------------------------------------------------------------
-def init_model(source: str, cfg: DaggerConfig) -> CosFlyVLA:
-    """A v1 checkpoint carried over to the DAgger config (module docstring)."""
-    from cosfly_policy.policies import default_checkpoint
+V1_CHECKPOINT = "sft-v1"  # the CPT + SFT + CoT recipe's checkpoint, shipped as DAgger's start
 
-    old = load_checkpoint(source or default_checkpoint("cosfly-vla"))
+
+def v1_checkpoint() -> Path:
+    from importlib import resources
+
+    return Path(str(resources.files("cosfly_policy"))) / "checkpoints" / V1_CHECKPOINT
+
+
+def init_model(source: str, cfg: DaggerConfig) -> CosFlyVLA:
+    """A checkpoint carried over to the DAgger config (module docstring). One that already
+    has this layout (e.g. an earlier DAgger run's) is continued as it is."""
+    old = load_checkpoint(source or v1_checkpoint())
     new_cfg = cfg.model_config(old.config)
+    if old.config.processing == new_cfg.processing:
+        return old
     model = CosFlyVLA(new_cfg)
     own = model.state_dict()
     for name, value in old.state_dict().items():
