@@ -142,3 +142,23 @@ def test_the_rl_actor_converts_actions_around_the_observed_prior(converted):
     chunk = prior + np.random.default_rng(0).normal(0, 0.5, prior.shape).astype(np.float32)
     np.testing.assert_allclose(actor.to_wire(actor.to_model(chunk)), chunk, atol=1e-4)
     assert torch.allclose(actor.to_model(prior), torch.zeros(8, 4), atol=1e-5)
+
+
+def test_residual_scale_zero_flies_the_prior_and_one_does_not(converted, tmp_path):
+    import torch
+
+    from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint, save_checkpoint
+    from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
+    from cosfly_policy.policies.pursuit import PursuitPolicy
+
+    path, window = converted
+    model = load_checkpoint(path)
+    with torch.no_grad():  # a residual that is far from zero
+        model.action_expert.out.bias.copy_(torch.tensor([0.5, -0.5, 0.2, 0.3]))
+    save_checkpoint(model, tmp_path / "moved", {"residual_scale": 0.0})
+    prior = PursuitPolicy().predict(window).chunk
+    served = CosFlyVLAPolicy(checkpoint=tmp_path / "moved", flow_source="mean")
+    assert served.residual_scale == 0.0  # read from the checkpoint's metadata
+    np.testing.assert_allclose(served.predict(window).chunk, prior, atol=1e-5)
+    full = CosFlyVLAPolicy(checkpoint=tmp_path / "moved", flow_source="mean", residual_scale=1)
+    assert np.abs(full.predict(window).chunk - prior).max() > 0.5

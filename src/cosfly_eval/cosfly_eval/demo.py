@@ -21,7 +21,8 @@ def shipped_policy() -> tuple[str, str]:
     path = default_checkpoint("cosfly-vla")
     if (path / "config.json").is_file():
         return "cosfly-vla", (
-            "the shipped CosFly-VLA checkpoint; what it can and cannot do yet: docs/model-card.md"
+            "the shipped CosFly-VLA checkpoint (v3: DAgger over the pursuit prior); its "
+            "closed-loop figures and limits: docs/model-card.md"
         )
     return (
         "expert",
@@ -46,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--policy",
         default="",
-        help="override the policy (cosfly-vla, openvla-style, servo, expert)",
+        help="override the policy (cosfly-vla, openvla-style, servo, pursuit, expert)",
     )
     parser.add_argument("--suite", default="seen-test", help="suite (default seen-test)")
     parser.add_argument(

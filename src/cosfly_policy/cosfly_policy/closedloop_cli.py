@@ -29,6 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--suite", default="seen-test", help="shipped suite name or a suite file")
     p.add_argument("--split", default=None, help="only episodes whose suite field is this")
     p.add_argument("--episodes", type=int, default=20, help="evenly spaced episodes (default 20)")
+    p.add_argument("--residual-scale", type=float, default=None,
+                   help="cosfly-vla with a prior: scale of the learned residual (default: "
+                   "the checkpoint's)")  # fmt: skip
     p.add_argument("--history", default="truth", choices=("truth", "predicted"))
     p.add_argument("--no-render", action="store_true",
                    help="skip the camera (only for policies that never read pixels)")  # fmt: skip
@@ -58,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         print(",".join(s.episode_id for s in specs))
         return 0
     runner = ClosedLoopRunner(render=not args.no_render, history=args.history)
-    policy = make(args.policy, args.checkpoint, runner, args.pursuit)
+    policy = make(args.policy, args.checkpoint, runner, args.pursuit, args.residual_scale)
     runs = []
     t0 = time.monotonic()
     try:
@@ -87,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def make(name: str, checkpoint: str | None, runner, pursuit: list[str] = ()):
+def make(name: str, checkpoint: str | None, runner, pursuit=(), residual_scale=None):
     if name == "expert":
         return runner.expert_policy()
     from cosfly_policy.policies import make_policy
@@ -104,6 +107,8 @@ def make(name: str, checkpoint: str | None, runner, pursuit: list[str] = ()):
                 raise SystemExit(f"--pursuit: no field {key!r} in PursuitConfig")
             setattr(cfg, key, type(getattr(cfg, key))(value))
         return make_policy(name, pursuit_config=cfg)
+    if name == "cosfly-vla" and residual_scale is not None:
+        return make_policy(name, checkpoint=checkpoint, residual_scale=residual_scale)
     return make_policy(name, checkpoint=checkpoint)
 
 

@@ -35,6 +35,9 @@ class CosFlyVLAPolicy:
                  (EG-FPO) optimises; None (default): what the checkpoint's metadata
                  asks for (RL exports "mean", so RL-tuned checkpoints are served as they
                  were trained), else "noise".
+    residual_scale: with an action prior, the chunk flown is prior + scale x the flow
+                 expert's residual; None (default): the checkpoint metadata's
+                 ``residual_scale``, else 1. 0 flies the prior alone (the ablation floor).
     num_threads: if set, ``torch.set_num_threads`` for this process. On a 2-core machine
                  shared with the simulator, 1 thread is much faster than 2: two OpenMP
                  threads competing with other busy processes stall at every barrier
@@ -54,6 +57,7 @@ class CosFlyVLAPolicy:
         flow_steps: int | None = None,
         num_threads: int | None = None,
         flow_source: str | None = None,
+        residual_scale: float | None = None,
     ) -> None:
         if flow_source not in (None, "noise", "mean"):
             raise ValueError(f"flow_source: expected 'noise' or 'mean', got {flow_source!r}")
@@ -72,6 +76,9 @@ class CosFlyVLAPolicy:
             log.info("cosfly-vla: random init (seed %d), no checkpoint", seed)
         self.model.eval()
         self.flow_source = flow_source or self.model.metadata.get("flow_source", "noise")
+        if residual_scale is None:
+            residual_scale = float(self.model.metadata.get("residual_scale", 1.0))
+        self.residual_scale = float(residual_scale)
         if checkpoint is not None:
             log.info("cosfly-vla: loaded %s (flow_source %s)", checkpoint, self.flow_source)
         self.flow_steps = flow_steps or self.model.config.action_expert.flow_steps
@@ -92,6 +99,9 @@ class CosFlyVLAPolicy:
         self.generator.manual_seed(self.seed)
         if self.prior is not None:
             self.prior.reset()
+
+    def _scale(self) -> float:
+        return self.residual_scale if self.config.processing.prior != "none" else 1.0
 
     def prior_inputs(self, window: Window) -> PriorInputs | None:
         """Advance the prior's track with this window; what the model reads of it."""
@@ -132,7 +142,7 @@ class CosFlyVLAPolicy:
             box=(out.box[0].cpu().numpy() * BOX_GRID).astype(np.float32),
             visibility=float(out.visibility[0]),
             chunk=chunk_to_wire(
-                out.chunk[0],
+                out.chunk[0] * self._scale(),
                 window.poses[-1],
                 self.config.processing,
                 prior,
