@@ -48,6 +48,7 @@ class PursuitConfig:
     altitude_gain: float = 0.5
     altitude_m: float = 0.0  # flight altitude; 0 = where the stand-off puts the target mid-image
     lost_climb_m: float = 0.0  # lost: climb this far above the cruise altitude (over canopies)
+    follow_trail: bool = False  # fly along the trail to the goal instead of cutting corners
     lateral_m: float = 0.0  # most the start's sideways offset from the trail is kept (road side)
     camera_pitch: float = DEFAULT_CAMERA.pitch
 
@@ -160,6 +161,28 @@ class PursuitPrior:
         dist2 = (dx * dx + dy * dy).min(-1)  # (N, 5)
         return (dist2 <= self.config.corridor_m**2).all(1)
 
+    def _along_trail(self, uav: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """The farthest trail point between the UAV and the goal that the UAV reaches in a
+        straight line inside the corridor (so it turns corners instead of cutting them);
+        the goal itself when the UAV is not on the trail or the way is straight."""
+        if len(self.trail) < 3:
+            return goal
+        poly = np.asarray(self.trail, np.float64)
+        d_uav = np.linalg.norm(poly - uav, axis=1)
+        i_u = int(np.argmin(d_uav))
+        if d_uav[i_u] > self.config.corridor_m + 1.0:
+            return goal
+        i_g = int(np.argmin(np.linalg.norm(poly - goal, axis=1)))
+        if i_g <= i_u + 1:
+            return goal
+        if self._chords_in_corridor(goal[None, :], uav, poly)[0]:
+            return goal
+        ahead = poly[i_u + 1 : i_g + 1]
+        ok = self._chords_in_corridor(ahead, uav, poly)
+        bad = np.flatnonzero(~ok)
+        last = (int(bad[0]) - 1) if bad.size else len(ahead) - 1
+        return ahead[max(last, 0)]
+
     def _side_offset(self, goal: np.ndarray, target: np.ndarray) -> np.ndarray:
         """The kept sideways offset, left of the goal -> target direction."""
         if not self.lateral:
@@ -195,6 +218,8 @@ class PursuitPrior:
                 trail = [*self.trail, target_next]
                 goal = self.goal(target_next, trail[:-1], horiz)
             goal = goal + self._side_offset(goal, target_next if not lost else last_seen)
+            if c.follow_trail:
+                goal = self._along_trail(uav[:2], goal)
             move = c.gain * (goal - uav[:2])
             n = float(np.hypot(*move))
             if n > lim.max_step_xy:
