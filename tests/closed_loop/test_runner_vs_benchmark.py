@@ -84,3 +84,24 @@ def test_a_failing_policy_is_held_and_counted(short_suite):
     assert run.holds == len(run.decisions) == run.metrics["steps"]
     assert all(np.all(d.executed == 0) for d in run.decisions)
     assert all(d.expert_chunk is not None and d.expert_chunk.shape == (8, 4) for d in run.decisions)
+
+
+def test_the_cli_scores_selects_and_shadows(short_suite, tmp_path, capsys):
+    from cosfly_policy.closedloop_cli import main
+
+    suite_path, specs = short_suite
+    assert main(["--suite", str(suite_path), "--episodes", "1", "--print-ids"]) == 0
+    assert capsys.readouterr().out.strip() == specs[0].episode_id
+    out = tmp_path / "shadow.json"
+    argv = ["--suite", str(suite_path), "--policy", "pursuit", "--no-render", "--shadow",
+            "--json", str(out), "--quiet"]  # fmt: skip
+    assert main(argv) == 0
+    data = json.loads(out.read_text())
+    assert [e["episode_id"] for e in data["episodes"]] == [s.episode_id for s in specs]
+    # The expert flew (shadow mode), so every episode follows its own reference path.
+    assert all(e["ade"] < 0.5 for e in data["episodes"])
+    first = data["summary"]["first_de_m"]
+    assert first["windows"] == sum(e["steps"] for e in data["episodes"])
+    assert first["policy"] >= 0 and first["constant_velocity"] >= 0
+    with pytest.raises(SystemExit):
+        main(["--suite", str(suite_path), "--policy", "pursuit", "--pursuit", "nope=1"])

@@ -16,6 +16,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -37,6 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="skip the camera (only for policies that never read pixels)")  # fmt: skip
     p.add_argument("--pursuit", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a PursuitConfig field (policy pursuit; repeatable)")  # fmt: skip
+    p.add_argument("--shadow", action="store_true",
+                   help="open loop: the expert flies, the policy answers every decision; "
+                   "report the first waypoint's error against the expert's beside a "
+                   "constant-velocity extrapolation of the pose history")  # fmt: skip
     p.add_argument("--json", default=None, help="write the per-episode rows and summary here")
     p.add_argument("--quiet", action="store_true", help="no per-episode lines")
     p.add_argument("--episode-ids", default="", help="comma-separated ids instead of --episodes")
@@ -62,11 +68,17 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     runner = ClosedLoopRunner(render=not args.no_render, history=args.history)
     policy = make(args.policy, args.checkpoint, runner, args.pursuit, args.residual_scale)
-    runs = []
+    runs, shadow = [], []
     t0 = time.monotonic()
     try:
         for i, spec in enumerate(specs):
-            run = runner.fly(policy, spec)
+            if args.shadow:
+                run = runner.fly(policy, spec, expert_prob=1.0, label=True, keep=True,
+                                 rng=np.random.default_rng(0))  # fmt: skip
+                shadow.extend(first_waypoint_errors(run))
+                run.decisions = []
+            else:
+                run = runner.fly(policy, spec)
             runs.append(run)
             if not args.quiet:
                 m = run.metrics
@@ -81,6 +93,11 @@ def main(argv: list[str] | None = None) -> int:
         runner.close()
     summary = summarise(runs)
     summary["policy"] = args.policy
+    if shadow:
+        err = np.array(shadow)
+        summary["first_de_m"] = {"policy": float(err[:, 0].mean()),
+                                 "constant_velocity": float(err[:, 1].mean()),
+                                 "hold": float(err[:, 2].mean()), "windows": len(err)}  # fmt: skip
     summary["wall_s"] = round(time.monotonic() - t0, 1)
     print(json.dumps(summary, indent=None))
     if args.json:
@@ -88,6 +105,23 @@ def main(argv: list[str] | None = None) -> int:
         rows = [r.row() for r in runs]
         Path(args.json).write_text(json.dumps({"episodes": rows, "summary": summary}, indent=1))
     return 0
+
+
+def first_waypoint_errors(run) -> list[tuple[float, float, float]]:
+    """Per decision: |first waypoint - the expert's| (m, 3-D) for the policy's chunk, for a
+    constant-velocity extrapolation of the window's last two poses over one decision
+    step, and for holding still."""
+    from cosfly_sim.limits import FRAMES_PER_STEP
+
+    out = []
+    for d in run.decisions:
+        truth = np.asarray(d.expert_chunk[0, :3], np.float64)
+        mine = np.asarray(d.prediction.chunk[0, :3], np.float64)
+        poses = np.asarray(d.window.poses, np.float64)
+        cv = (poses[-1, :3] - poses[-2, :3]) * FRAMES_PER_STEP
+        out.append((float(np.linalg.norm(mine - truth)), float(np.linalg.norm(cv - truth)),
+                    float(np.linalg.norm(truth))))  # fmt: skip
+    return out
 
 
 def make(name: str, checkpoint: str | None, runner, pursuit=(), residual_scale=None):
