@@ -146,7 +146,6 @@ def test_the_rl_actor_converts_actions_around_the_observed_prior(converted):
 
 def test_residual_scale_zero_flies_the_prior_and_one_does_not(converted, tmp_path):
     import torch
-
     from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint, save_checkpoint
     from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
     from cosfly_policy.policies.pursuit import PursuitPolicy
