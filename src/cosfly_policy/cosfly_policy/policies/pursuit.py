@@ -48,7 +48,7 @@ class PursuitConfig:
     altitude_gain: float = 0.5
     altitude_m: float = 0.0  # flight altitude; 0 = where the stand-off puts the target mid-image
     lost_climb_m: float = 0.0  # lost: climb this far above the cruise altitude (over canopies)
-    follow_trail: bool = False  # fly along the trail to the goal instead of cutting corners
+    follow_trail: bool = True  # fly along the trail to the goal instead of cutting corners
     lateral_m: float = 0.0  # most the start's sideways offset from the trail is kept (road side)
     camera_pitch: float = DEFAULT_CAMERA.pitch
 
