@@ -125,7 +125,7 @@ def cached_speed(work: Path, args) -> dict:
     from cosfly_policy.training.dataset import SampleDataset
 
     config = CosFlyVLAConfig.tiny() if args.model == "tiny" else CosFlyVLAConfig()
-    data = SampleDataset(work / "data", [work / "data" / "samples" / "sft.jsonl"], "sft", config)
+    data = SampleDataset(work / "data", [work / "data" / "samples" / "sft.jsonl"], "track", config)
     n = min(len(data), 64)
     t0 = time.perf_counter()
     inputs, targets, _ = data.load(range(n))
