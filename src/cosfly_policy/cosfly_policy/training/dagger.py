@@ -252,7 +252,8 @@ def collect_episode(args: tuple) -> tuple[str, int, int]:
     from cosfly_policy.runner import ClosedLoopRunner
 
     spec = EpisodeSpec.from_dict(spec_dict)
-    policy = CosFlyVLAPolicy(checkpoint=ckpt, flow_source="mean", seed=seed)
+    # The round flies what it trains: the whole residual, whatever a checkpoint serves with.
+    policy = CosFlyVLAPolicy(checkpoint=ckpt, flow_source="mean", seed=seed, residual_scale=1.0)
     runner = ClosedLoopRunner(render=True)
     try:
         run = runner.fly(policy, spec, label=True, expert_prob=beta,
