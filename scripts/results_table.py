@@ -16,30 +16,26 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-from cosfly_eval.report import bootstrap_ci
+from cosfly_eval.report import bootstrap_ci, load_results, stats
 
 SPLITS = ("seen-test", "unseen-test")
-METRICS = (("sr", "SR", "{:.0%}"), ("collision", "Coll.", "{:.0%}"), ("tcr", "TCR", "{:.0%}"),
-           ("atf", "ATF", "{:.1f}"), ("derr", "dErr (m)", "{:.1f}"))  # fmt: skip
+# (report stats key, column, format); collisions get their interval here, the others from
+# report.stats (CI_METRICS).
+METRICS = (("sr", "SR", "pct"), ("collision_rate", "Coll.", "pct"), ("tcr", "TCR", "pct"),
+           ("atf", "ATF", "num"), ("derr", "dErr (m)", "num"))  # fmt: skip
 
 
-def load(files: list[str]) -> list[dict]:
-    rows = []
-    for f in files:
-        data = json.loads(Path(f).read_text())
-        rows += [e for e in data["episodes"] if e.get("valid", True)]
-    return rows
-
-
-def cell(rows: list[dict], key: str, fmt: str) -> str:
-    if not rows:
+def cell(results: list, key: str, kind: str) -> str:
+    valid = [r for r in results if r.valid]
+    if not valid:
         return "-"
-    vals = [float(r[key]) for r in rows]
-    lo, hi = bootstrap_ci(vals)
-    if key in ("sr", "collision", "tcr"):
-        return f"{fmt.format(np.mean(vals))} [{lo:.0%}, {hi:.0%}]"
-    return fmt.format(np.mean(vals))
+    s = stats(valid)
+    if kind == "num":
+        return f"{s[key]:.1f}"
+    ci = s["ci"].get(key)
+    if key == "collision_rate":
+        ci = bootstrap_ci([float(r.collision) for r in valid])
+    return f"{s[key]:.0%} [{ci[0]:.0%}, {ci[1]:.0%}]"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -54,14 +50,16 @@ def main(argv: list[str] | None = None) -> int:
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     for spec in args.rows:
         label, _, files = spec.partition("=")
-        rows = load(files.split(","))
-        by = {s: [r for r in rows if r["suite"] == s] for s in SPLITS}
-        cells = [label, "/".join(str(len(by[s])) for s in SPLITS)]
+        results = [
+            r for f in files.split(",") for r in load_results(json.loads(Path(f).read_text()))
+        ]
+        by = {s: [r for r in results if r.suite == s] for s in SPLITS}
+        cells = [label, "/".join(str(sum(r.valid for r in by[s])) for s in SPLITS)]
         for split in SPLITS:
-            cells += [cell(by[split], k, f) for k, _, f in METRICS]
+            cells += [cell(by[split], k, kind) for k, _, kind in METRICS]
         for split in SPLITS:
-            hard = [r for r in by[split] if r["difficulty"] == "Hard"]
-            cells.append(cell(hard, "sr", "{:.0%}").split(" ")[0])
+            hard = [r for r in by[split] if r.difficulty == "Hard"]
+            cells.append(cell(hard, "sr", "pct").split(" ")[0])
         lines.append("| " + " | ".join(cells) + " |")
     text = "\n".join(lines) + "\n"
     print(text)

@@ -102,6 +102,6 @@ def test_the_cli_scores_selects_and_shadows(short_suite, tmp_path, capsys):
     assert all(e["ade"] < 0.5 for e in data["episodes"])
     first = data["summary"]["first_de_m"]
     assert first["windows"] == sum(e["steps"] for e in data["episodes"])
-    assert first["policy"] >= 0 and first["constant_velocity"] >= 0
+    assert first["hold"] > 0  # the expert moved, so standing still is an error
     with pytest.raises(SystemExit):
         main(["--suite", str(suite_path), "--policy", "pursuit", "--pursuit", "nope=1"])

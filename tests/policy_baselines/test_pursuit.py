@@ -17,7 +17,7 @@ def _box_for(pose, target_xy):
     from cosfly_policy.policies.servo import TargetTrack
 
     servo.track = TargetTrack(np.asarray(target_xy, float), np.zeros(2), 0.0, 0.875)
-    return servo._predict_box(np.asarray(pose, float), np.asarray(target_xy, float))
+    return servo.predict_box(np.asarray(pose, float), np.asarray(target_xy, float))
 
 
 def _window(step, poses, targets, visible=True):

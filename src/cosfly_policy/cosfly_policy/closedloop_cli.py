@@ -14,7 +14,6 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -53,9 +52,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from cosfly_eval.evaluator import EpisodeResult
+    from cosfly_eval.report import build_report, write_json
     from cosfly_sim.suites import load_suite
 
-    from cosfly_policy.runner import ClosedLoopRunner, evenly_spaced, summarise
+    from cosfly_policy.runner import ClosedLoopRunner, evenly_spaced
 
     suite = load_suite(args.suite)
     specs = suite.split(args.split) if args.split else suite.episodes
@@ -66,8 +67,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.print_ids:
         print(",".join(s.episode_id for s in specs))
         return 0
-    runner = ClosedLoopRunner(render=not args.no_render, history=args.history)
-    policy = make(args.policy, args.checkpoint, runner, args.pursuit, args.residual_scale)
+    runner = ClosedLoopRunner(
+        render=not args.no_render, history=args.history, privileged=args.policy == "expert"
+    )
+    policy = make(args.policy, args.checkpoint, args.pursuit, args.residual_scale)
     runs, shadow = [], []
     t0 = time.monotonic()
     try:
@@ -91,20 +94,36 @@ def main(argv: list[str] | None = None) -> int:
                 )
     finally:
         runner.close()
-    summary = summarise(runs)
-    summary["policy"] = args.policy
+    report = build_report(
+        [EpisodeResult.from_dict({**r.row(), "policy": args.policy}) for r in runs]
+    )
+    summary = {"policy": args.policy, "holds": sum(r.holds for r in runs)}
     if shadow:
         err = np.array(shadow)
         summary["first_de_m"] = {"policy": float(err[:, 0].mean()),
                                  "constant_velocity": float(err[:, 1].mean()),
                                  "hold": float(err[:, 2].mean()), "windows": len(err)}  # fmt: skip
     summary["wall_s"] = round(time.monotonic() - t0, 1)
-    print(json.dumps(summary, indent=None))
+    report["summary"] = summary
+    print(headline(report))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        rows = [r.row() for r in runs]
-        Path(args.json).write_text(json.dumps({"episodes": rows, "summary": summary}, indent=1))
+        write_json(report, args.json)
     return 0
+
+
+def headline(report: dict) -> str:
+    """One line per split: SR, collisions, TCR, ATF, dErr (means) and SR per grade."""
+    lines = []
+    for split, entry in report["aggregate"]["splits"].items():
+        a = entry["all"]
+        grades = " ".join(f"{g} {entry[g]['sr']:.0%}" for g in ("Easy", "Medium", "Hard")
+                          if entry[g]["sr"] is not None)  # fmt: skip
+        lines.append(
+            f"{split}: {a['valid']} episodes, SR {a['sr']:.0%} [{a['ci']['sr'][0]:.0%}, "
+            f"{a['ci']['sr'][1]:.0%}], collisions {a['collision_rate']:.0%}, TCR {a['tcr']:.0%}, "
+            f"ATF {a['atf']:.1f}, dErr {a['derr']:.1f} m ({grades})"
+        )
+    return "\n".join(lines + [json.dumps(report["summary"])])
 
 
 def first_waypoint_errors(run) -> list[tuple[float, float, float]]:
@@ -124,9 +143,7 @@ def first_waypoint_errors(run) -> list[tuple[float, float, float]]:
     return out
 
 
-def make(name: str, checkpoint: str | None, runner, pursuit=(), residual_scale=None):
-    if name == "expert":
-        return runner.expert_policy()
+def make(name: str, checkpoint: str | None, pursuit=(), residual_scale=None):
     from cosfly_policy.policies import make_policy
 
     if name == "pursuit" and pursuit:
@@ -139,7 +156,10 @@ def make(name: str, checkpoint: str | None, runner, pursuit=(), residual_scale=N
             key, _, value = item.partition("=")
             if key not in {f.name for f in dataclasses.fields(cfg)}:
                 raise SystemExit(f"--pursuit: no field {key!r} in PursuitConfig")
-            setattr(cfg, key, type(getattr(cfg, key))(value))
+            kind = type(getattr(cfg, key))
+            setattr(
+                cfg, key, value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
+            )
         return make_policy(name, pursuit_config=cfg)
     if name == "cosfly-vla" and residual_scale is not None:
         return make_policy(name, checkpoint=checkpoint, residual_scale=residual_scale)

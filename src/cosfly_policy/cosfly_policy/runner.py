@@ -21,10 +21,12 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from cosfly_sim.expert_policy import PRIVILEGED_ENV
 from cosfly_sim.limits import HISTORY_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
 
 from cosfly_policy.controller import RecedingHorizonController
 from cosfly_policy.interface import Policy, Prediction, Window
+from cosfly_policy.tracker_core import predicted_history
 
 HISTORY_MODES = ("truth", "predicted")
 BLACK_FRAMES = np.zeros((HISTORY_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH, 3), np.uint8)
@@ -66,47 +68,41 @@ class EpisodeRun:
             "valid": True,
             "reason": "",
             **self.metrics,
-            "holds": self.holds,
-            "collided_with": self.collided_with,
+            "note": "; ".join(
+                x
+                for x in (
+                    f"hit {self.collided_with}" if self.collided_with else "",
+                    f"{self.holds} holds" if self.holds else "",
+                )
+                if x
+            ),  # fmt: skip
         }
-
-
-class ExpertAsPolicy:
-    """The privileged expert behind the Policy interface, for the in-process loop only:
-    it reads the live env's plan (the ROS graph uses cosfly_sim.expert_policy instead)."""
-
-    name = "expert"
-
-    def __init__(self, env) -> None:
-        self.env = env
-
-    def reset(self) -> None:
-        """No state of its own."""
-
-    def predict(self, window: Window) -> Prediction:
-        chunk = np.asarray(self.env.expert_chunk(), np.float32)
-        box = np.asarray(window.boxes[-1], np.float32)
-        return Prediction(box=box, visibility=float(window.visible[-1]), chunk=chunk)
 
 
 class ClosedLoopRunner:
     """Owns one TrackingEnv (one PyBullet client); flies one episode at a time."""
 
-    def __init__(self, render: bool = True, history: str = "truth", seed_offset: int = 0):
+    def __init__(
+        self,
+        render: bool = True,
+        history: str = "truth",
+        seed_offset: int = 0,
+        privileged: bool = False,
+    ):
+        """privileged: windows carry the live env, for the expert policy (``make_policy
+        ("expert")``) as the tracker's ``needs_privileged`` does; learned policies never."""
         from cosfly_sim.env import TrackingEnv
 
         if history not in HISTORY_MODES:
             raise ValueError(f"history must be one of {HISTORY_MODES}, got {history!r}")
         self.render = render
         self.history = history
+        self.privileged = privileged
         self.env = TrackingEnv(render=render, seed_offset=seed_offset)
         self.controller = RecedingHorizonController()
 
     def close(self) -> None:
         self.env.close()
-
-    def expert_policy(self) -> ExpertAsPolicy:
-        return ExpertAsPolicy(self.env)
 
     def _window(self, frames: list, prompt: str, last: Prediction | None) -> Window:
         recent = frames[-HISTORY_FRAMES:]
@@ -114,10 +110,7 @@ class ClosedLoopRunner:
             boxes = np.stack([f.truth.bbox for f in recent[:-1]]).astype(np.float32)
             visible = np.array([f.truth.visible for f in recent[:-1]], bool)
         else:
-            box = np.zeros(4, np.float32) if last is None else np.asarray(last.box, np.float32)
-            vis = last is not None and last.visibility >= 0.5
-            boxes = np.tile(box, (HISTORY_FRAMES - 1, 1))
-            visible = np.full(HISTORY_FRAMES - 1, vis, bool)
+            boxes, visible = predicted_history(last)
         images = np.stack([f.image for f in recent]) if self.render else BLACK_FRAMES
         return Window(
             frames=images,
@@ -127,6 +120,8 @@ class ClosedLoopRunner:
             visible=visible,
             step=self.env.step_index,
             stamp=float(recent[-1].stamp),
+            # The privileged expert (cosfly_sim.expert_policy) plans from the live env.
+            privileged={PRIVILEGED_ENV: self.env} if self.privileged else None,
         )
 
     # -- one decision at a time (RL rollouts drive the loop themselves) ----------------
@@ -238,25 +233,3 @@ def evenly_spaced(specs: list, count: int) -> list:
         return list(specs)
     idx = np.linspace(0, len(specs) - 1, count).round().astype(int)
     return [specs[i] for i in idx]
-
-
-def summarise(runs: list[EpisodeRun]) -> dict:
-    """SR, collision rate, TCR, ATF, dErr, ADE means over episodes (and per grade SR)."""
-    if not runs:
-        return {}
-    m = [r.metrics for r in runs]
-    out = {
-        "episodes": len(runs),
-        "sr": float(np.mean([x["sr"] for x in m])),
-        "collision": float(np.mean([x["collision"] for x in m])),
-        "tcr": float(np.mean([x["tcr"] for x in m])),
-        "atf": float(np.mean([x["atf"] for x in m])),
-        "derr": float(np.mean([x["derr"] for x in m])),
-        "ade": float(np.mean([x["ade"] for x in m])),
-        "holds": int(sum(r.holds for r in runs)),
-    }
-    for grade in ("Easy", "Medium", "Hard"):
-        sel = [r.metrics["sr"] for r in runs if r.difficulty == grade]
-        if sel:
-            out[f"sr_{grade.lower()}"] = float(np.mean(sel))
-    return out

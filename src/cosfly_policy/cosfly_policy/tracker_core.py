@@ -50,6 +50,19 @@ from cosfly_policy.interface import Policy, Prediction, Window
 NS = 1_000_000_000
 FRAME_NS = round(FRAME_DT * NS)
 HISTORY_SOURCES = ("truth", "predicted")
+
+
+def predicted_history(
+    last: Prediction | None, visibility_threshold: float = 0.5
+) -> tuple[np.ndarray, np.ndarray]:
+    """The history of history_source=predicted: the last prediction's box and visibility
+    for every previous frame (zeros / not visible before the first prediction).
+    -> boxes (K-1, 4) float32, visible (K-1,) bool."""
+    box = np.zeros(4, np.float32) if last is None else np.asarray(last.box, np.float32)
+    vis = last is not None and last.visibility >= visibility_threshold
+    return np.tile(box, (HISTORY_FRAMES - 1, 1)), np.full(HISTORY_FRAMES - 1, vis, bool)
+
+
 ENCODING = "rgb8"
 
 # EpisodeStatus.state values (cosfly_msgs/EpisodeStatus.msg).
@@ -579,11 +592,9 @@ class TrackerCore:
             boxes = np.stack([s.truth_box for s in slots[:-1]]).astype(np.float32)
             visible = np.array([s.truth_visible for s in slots[:-1]], bool)
         else:
-            last = self._last_prediction
-            box = np.zeros(4, np.float32) if last is None else np.asarray(last.box, np.float32)
-            vis = last is not None and last.visibility >= self.config.visibility_threshold
-            boxes = np.tile(box, (HISTORY_FRAMES - 1, 1))
-            visible = np.full(HISTORY_FRAMES - 1, vis, bool)
+            boxes, visible = predicted_history(
+                self._last_prediction, self.config.visibility_threshold
+            )
         return Window(
             privileged=slots[-1].privileged if self.needs_privileged else None,
             frames=np.stack([s.image for s in slots]),

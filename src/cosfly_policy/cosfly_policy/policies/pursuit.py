@@ -32,8 +32,6 @@ from cosfly_sim.limits import ACTION_HORIZON, STANDOFF_M, STEP_DT, UAV_LIMITS, w
 from cosfly_policy.interface import Prediction, Window
 from cosfly_policy.policies.servo import ServoConfig, ServoPolicy
 
-TARGET_CENTRE_Z = 0.875  # the servo's assumed target centre height (half of 1.75 m)
-
 
 @dataclass
 class PursuitConfig:
@@ -46,10 +44,7 @@ class PursuitConfig:
     hidden_standoff_m: float = 3.0  # lost: close in on where the target was last seen
     gain: float = 0.8  # fraction of the way to the goal per step (momentum does the rest)
     altitude_gain: float = 0.5
-    altitude_m: float = 0.0  # flight altitude; 0 = where the stand-off puts the target mid-image
-    lost_climb_m: float = 0.0  # lost: climb this far above the cruise altitude (over canopies)
     follow_trail: bool = True  # fly along the trail to the goal instead of cutting corners
-    lateral_m: float = 0.0  # most the start's sideways offset from the trail is kept (road side)
     camera_pitch: float = DEFAULT_CAMERA.pitch
 
 
@@ -67,7 +62,6 @@ class PursuitPrior:
     def reset(self) -> None:
         self._servo.reset()
         self.trail: list[np.ndarray] = []  # oldest first, (2,) map xy
-        self.lateral: float | None = None  # signed offset left of the walking direction (m)
         self._last_stamp = -math.inf
 
     # -- perception ---------------------------------------------------------------------
@@ -78,31 +72,25 @@ class PursuitPrior:
         self._last_stamp = window.stamp
         if not self.trail:  # the UAV's own start is free space: the trail's tail
             self.trail.append(np.asarray(window.poses[0][:2], np.float64))
-        self._servo._update_track(window)
+        self._servo.update_track(window)
         track = self._servo.track
         if track is None:
             return
-        for _, xyz in self._servo._observe(window):
+        for _, xyz in self._servo.observe(window):
             self._add(np.asarray(xyz[:2], np.float64))
         self._add(track.xy.copy())
-        speed = float(np.hypot(*track.vel))
-        if self.lateral is None and speed > 0.3:
-            # The start pose sits over the road beside the target's sidewalk: keep that side.
-            heading = track.vel / speed
-            rel = np.asarray(window.poses[-1][:2], np.float64) - track.xy
-            lat = float(heading[0] * rel[1] - heading[1] * rel[0])
-            self.lateral = float(np.clip(lat, -self.config.lateral_m, self.config.lateral_m))
 
     def _add(self, xy: np.ndarray) -> None:
         c = self.config
         if self.trail and np.linalg.norm(xy - self.trail[-1]) < c.trail_spacing_m:
             return
         self.trail.append(xy)
-        total, keep = 0.0, len(self.trail) - 1
-        while keep > 0 and total < c.trail_length_m:
-            total += float(np.linalg.norm(self.trail[keep] - self.trail[keep - 1]))
-            keep -= 1
-        del self.trail[:keep]
+        # Keep the newest breadcrumbs up to the first that reaches trail_length_m back.
+        pts = np.asarray(self.trail)
+        back = np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1)[::-1])
+        reached = np.flatnonzero(back >= c.trail_length_m)
+        if reached.size:
+            del self.trail[: len(self.trail) - 2 - int(reached[0])]
 
     @property
     def seen(self) -> bool:
@@ -183,16 +171,6 @@ class PursuitPrior:
         last = (int(bad[0]) - 1) if bad.size else len(ahead) - 1
         return ahead[max(last, 0)]
 
-    def _side_offset(self, goal: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """The kept sideways offset, left of the goal -> target direction."""
-        if not self.lateral:
-            return np.zeros(2)
-        d = target - goal
-        n = float(np.hypot(*d))
-        if n < 1.0:
-            return np.zeros(2)
-        return self.lateral * np.array([-d[1], d[0]]) / n
-
     def chunk(self, window: Window) -> np.ndarray:
         """(H_a, 4) map-frame chunk; zeros before the target was ever seen."""
         c = self.config
@@ -202,12 +180,11 @@ class PursuitPrior:
             return out
         xy, vel, hidden = est
         uav = np.asarray(window.poses[-1], np.float64).copy()
-        z_goal = c.altitude_m or TARGET_CENTRE_Z + c.standoff_m * math.sin(c.camera_pitch)
-        horiz = math.sqrt(max(c.standoff_m**2 - (z_goal - TARGET_CENTRE_Z) ** 2, 1.0))
+        track = self._servo.track
+        z_goal = track.z + c.standoff_m * math.sin(c.camera_pitch)  # target mid-image
+        horiz = math.sqrt(max(c.standoff_m**2 - (z_goal - track.z) ** 2, 1.0))
         lost = hidden > STEP_DT  # no visible frame in this window
-        if lost:
-            z_goal += c.lost_climb_m
-        last_seen = self._servo.track.xy
+        last_seen = track.xy
         lim = UAV_LIMITS
         for k in range(ACTION_HORIZON):
             t_next = (k + 1) * STEP_DT
@@ -217,7 +194,6 @@ class PursuitPrior:
             else:
                 trail = [*self.trail, target_next]
                 goal = self.goal(target_next, trail[:-1], horiz)
-            goal = goal + self._side_offset(goal, target_next if not lost else last_seen)
             if c.follow_trail:
                 goal = self._along_trail(uav[:2], goal)
             move = c.gain * (goal - uav[:2])
@@ -252,7 +228,7 @@ class PursuitPolicy:
         self.prior.update(window)
         if not self.prior.seen:
             return Prediction.hold("pursuit: target never seen")
-        box = self.prior._servo._predict_box(
+        box = self.prior._servo.predict_box(
             np.asarray(window.poses[-1], np.float64), self.prior.target_estimate(window.stamp)[0]
         )
         return Prediction(

@@ -172,7 +172,7 @@ class ServoPolicy:
         w = var_ground / (var_size + var_ground)
         return w * d_size + (1.0 - w) * d_ground
 
-    def _observe(self, window: Window) -> list[tuple[float, np.ndarray]]:
+    def observe(self, window: Window) -> list[tuple[float, np.ndarray]]:
         """(stamp, target centre xyz) per usable visible history frame."""
         c = self.config
         sx, sy = IMAGE_WIDTH / BOX_GRID, IMAGE_HEIGHT / BOX_GRID
@@ -193,9 +193,9 @@ class ServoPolicy:
             seen.append((stamp, pose[:3] + d * ray))
         return seen
 
-    def _update_track(self, window: Window) -> None:
+    def update_track(self, window: Window) -> None:
         c = self.config
-        seen = self._observe(window)
+        seen = self.observe(window)
         if not seen:
             return  # keep extrapolating the previous track
         stamps = np.array([s for s, _ in seen])
@@ -219,7 +219,7 @@ class ServoPolicy:
 
     # -- the box we expect in the current frame ------------------------------------------
 
-    def _predict_box(self, pose: np.ndarray, target_xy: np.ndarray) -> np.ndarray:
+    def predict_box(self, pose: np.ndarray, target_xy: np.ndarray) -> np.ndarray:
         """The box (0-1000 grid) of an upright target of the assumed size at target_xy,
         seen from ``pose``; zeros if its centre is not in front of the camera's view."""
         c = self.config
@@ -291,14 +291,14 @@ class ServoPolicy:
             self._pid_range = _Pid(c.kp_range, c.ki_range, c.kd_range, c.integral_limit)
             self._pid_yaw = _Pid(c.kp_yaw, c.ki_yaw, c.kd_yaw, c.integral_limit)
         self._last_step, self._last_stamp = window.step, window.stamp
-        self._update_track(window)
+        self.update_track(window)
         if self.track is None:
             return Prediction.hold("servo: target never seen")
 
         c = self.config
         pose = window.poses[-1].astype(np.float64)
         target_now = self.track.predict(window.stamp, c.max_extrapolation_s)
-        box = self._predict_box(pose, target_now)
+        box = self.predict_box(pose, target_now)
         visibility = float(bool(window.visible[-1]))
 
         chunk = np.zeros((ACTION_HORIZON, 4))

@@ -98,8 +98,7 @@ def to_cached(inputs: ModelInputs, targets: Targets) -> dict[str, np.ndarray]:
 
 def raw_fields(decision, prior) -> dict[str, np.ndarray]:
     """The wire-unit record of one labelled decision (see RAW_ARRAYS)."""
-    w = decision.window
-    p = prior if prior is not None else None
+    w, p = decision.window, prior
     target = np.zeros(6, np.float32)
     if p is not None and p.seen:
         target[:] = (*p.target, *p.velocity, p.hidden_s, 1.0)
@@ -108,7 +107,9 @@ def raw_fields(decision, prior) -> dict[str, np.ndarray]:
         "raw_boxes": np.asarray(w.boxes, np.float32),
         "raw_visible": np.asarray(w.visible, np.float32),
         "raw_expert": np.asarray(decision.expert_chunk, np.float32),
-        "raw_prior": np.zeros((8, 4), np.float32) if p is None else p.chunk.astype(np.float32),
+        "raw_prior": np.asarray(
+            np.zeros_like(decision.expert_chunk) if p is None else p.chunk, np.float32
+        ),
         "raw_target": target,
     }
 
@@ -267,8 +268,8 @@ def collect_episode(args: tuple) -> tuple[str, int, int]:
         if d.expert_chunk is None or "hold" in d.prediction.extra:
             continue
         inputs = process_window(d.window, cfg.processing, cfg.scales, prior)
-        targets = make_targets(np.zeros((8, 4)), d.truth_box, d.truth_visible)
-        targets.chunk = chunk_to_model(
+        targets = make_targets(d.expert_chunk, d.truth_box, d.truth_visible)
+        targets.chunk = chunk_to_model(  # the residual / heading-frame form the model learns
             d.expert_chunk, d.window.poses[-1], cfg.processing, prior, policy.model.normaliser
         ).unsqueeze(0)
         samples.append(to_cached(inputs, targets) | raw_fields(d, prior))

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
-from cosfly_sim.limits import BOX_GRID, IMAGE_HEIGHT, IMAGE_WIDTH
+from cosfly_sim.limits import ACTION_HORIZON, BOX_GRID, IMAGE_HEIGHT, IMAGE_WIDTH
 
 from cosfly_policy.interface import Window
 from cosfly_policy.models.cosfly_vla.configuration import ActionScales, ProcessingConfig
@@ -56,17 +56,11 @@ def rotate_xy(xy: np.ndarray, angle: float) -> np.ndarray:
     return np.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], -1)
 
 
-def chunk_to_heading_frame(chunk: np.ndarray, yaw: float) -> np.ndarray:
-    """(..., 4) map-frame deltas -> the frame of heading ``yaw`` (x forward, y left)."""
+def rotate_chunk(chunk: np.ndarray, angle: float) -> np.ndarray:
+    """(..., 4) deltas with their dx, dy rotated by ``angle`` rad: -yaw takes map-frame
+    deltas to the frame of heading yaw (x forward, y left), +yaw back."""
     out = np.array(chunk, np.float64, copy=True)
-    out[..., :2] = rotate_xy(out[..., :2], -yaw)
-    return out
-
-
-def chunk_to_map_frame(chunk: np.ndarray, yaw: float) -> np.ndarray:
-    """Inverse of ``chunk_to_heading_frame``."""
-    out = np.array(chunk, np.float64, copy=True)
-    out[..., :2] = rotate_xy(out[..., :2], yaw)
+    out[..., :2] = rotate_xy(out[..., :2], angle)
     return out
 
 
@@ -85,7 +79,7 @@ class PriorInputs:
     seen: bool
 
     @staticmethod
-    def empty(horizon: int = 8) -> PriorInputs:
+    def empty(horizon: int = ACTION_HORIZON) -> PriorInputs:
         return PriorInputs(np.zeros((horizon, 4)), np.zeros(2), np.zeros(2), 0.0, False)
 
 
@@ -247,7 +241,7 @@ def chunk_to_model(
     if cfg.prior != "none" and prior is not None:
         chunk = chunk - prior.chunk
     if cfg.egocentric:
-        chunk = chunk_to_heading_frame(chunk, float(window_pose[3]))
+        chunk = rotate_chunk(chunk, -float(window_pose[3]))
     return normaliser.to_model(chunk)
 
 
@@ -261,7 +255,7 @@ def chunk_to_wire(
     """Inverse of ``chunk_to_model``: (H_a, 4) float32 map-frame wire chunk."""
     chunk = normaliser.to_wire(model_chunk).astype(np.float64)
     if cfg.egocentric:
-        chunk = chunk_to_map_frame(chunk, float(window_pose[3]))
+        chunk = rotate_chunk(chunk, float(window_pose[3]))
     if cfg.prior != "none" and prior is not None:
         chunk = chunk + prior.chunk
     return chunk.astype(np.float32)
