@@ -63,6 +63,9 @@ def test_node_scores_each_episode_as_it_ends(launch, ros_node):
     assert ros_node.spin_until(
         lambda: all(p.get_subscription_count() > 0 for p in pubs.values()), 30
     ), node_proc.log()
+    # A reliable writer can drop its first sample right after matching (seen once on a fresh
+    # clone: frame 0's truth missing); let the handshake settle before publishing.
+    ros_node.spin_until(lambda: False, 0.5)
     for _, topic, msg in sorted(msgs, key=lambda m: m[0]):
         pubs[topic].publish(to_rclpy(topic, msg)[1])
         ros_node.spin_until(lambda: False, 0.002)
