@@ -44,8 +44,9 @@ def test_closes_in_on_a_far_target_and_waits_for_a_near_one():
     targets = [[25.0 + 0.65 * i, 0.0] for i in range(5)]
     far = PursuitPolicy().predict(_window(0, [[-20.0, 0.0, 12.8, 0.0]] * 5, targets))
     assert far.chunk[0, 0] > 2.0 and abs(far.chunk[0, 1]) < 0.5, far.chunk[0]
-    # Too close: it never backs into space it has not seen anyone walk through; it waits.
-    near = PursuitPolicy().predict(_window(0, [[15.0, 0.0, 12.8, 0.0]] * 5, targets))
+    # Closer than the stand-off (10.7 m back at 14 m slant): it never backs into space it
+    # has not seen anyone walk through; it waits.
+    near = PursuitPolicy().predict(_window(0, [[22.0, 0.0, 10.0, 0.0]] * 5, targets))
     assert np.abs(near.chunk[0, :2]).max() < 0.5, near.chunk[0]
     assert np.all(np.isfinite(near.chunk))
 

@@ -149,3 +149,20 @@ def test_skipped_decisions_keep_the_track_and_new_episodes_drop_it():
     # Step numbers restart: a new episode, and the old target must not leak into it.
     fresh = servo.predict(window_for(pose, walk, stamp=2.0, step=0, visible=False))
     assert "hold" in fresh.extra
+
+
+def test_a_repeated_box_is_one_measurement():
+    """Predicted history repeats the tracker's last box for every previous frame while the
+    UAV moves; back-projected with each frame's pose it would smear into a fake velocity."""
+    pose = np.array([0.0, 0.0, 12.8, 0.0])
+    w = window_for(pose, lambda t: np.array([25.0, 0.0]))
+    moving = np.array([pose + [1.5 * i, 0.0, 0.0, 0.0] for i in range(HISTORY_FRAMES)])
+    repeated = Window(frames=w.frames, prompt=w.prompt, poses=moving,
+                      boxes=np.tile(w.boxes[0], (HISTORY_FRAMES - 1, 1)), visible=w.visible,
+                      step=w.step, stamp=w.stamp)  # fmt: skip
+    seen = ServoPolicy().observe(repeated)
+    assert len(seen) == 1
+    assert seen[0][0] == repeated.stamp - (HISTORY_FRAMES - 1) * FRAME_DT  # the oldest frame
+    # Distinct boxes (a walking target) are all used.
+    walking = window_for(pose, lambda t: np.array([25.0, 1.2 * t]))
+    assert len(ServoPolicy().observe(walking)) == HISTORY_FRAMES - 1

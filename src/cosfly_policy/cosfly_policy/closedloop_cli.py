@@ -42,6 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="open loop: the expert flies, the policy answers every decision; "
                    "report the first waypoint's error against the expert's beside a "
                    "constant-velocity extrapolation of the pose history")  # fmt: skip
+    p.add_argument("--teacher", default=None, choices=("expert", "correction"),
+                   help="privileged teacher that flies every step instead of the policy "
+                   "(correction: the policy's prior chunk corrected with the map's ray "
+                   "tests, the DAgger labeller's upper bound); default: the policy flies")  # fmt: skip
     p.add_argument("--json", default=None, help="write the per-episode rows and summary here")
     p.add_argument("--quiet", action="store_true", help="no per-episode lines")
     p.add_argument("--episode-ids", default="", help="comma-separated ids instead of --episodes")
@@ -70,6 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     runner = ClosedLoopRunner(
         render=not args.no_render, history=args.history, privileged=args.policy == "expert"
     )
+    teach = {} if args.teacher is None else {"teacher": args.teacher, "expert_prob": 1.0,
+                                              "rng": np.random.default_rng(0)}  # fmt: skip
     policy = make(args.policy, args.checkpoint, args.pursuit, args.residual_scale)
     runs, shadow = [], []
     t0 = time.monotonic()
@@ -81,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
                 shadow.extend(first_waypoint_errors(run))
                 run.decisions = []
             else:
-                run = runner.fly(policy, spec)
+                run = runner.fly(policy, spec, **teach)
             runs.append(run)
             if not args.quiet:
                 m = run.metrics

@@ -22,13 +22,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from cosfly_sim.expert_policy import PRIVILEGED_ENV
-from cosfly_sim.limits import HISTORY_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
+from cosfly_sim.limits import ACTION_HORIZON, HISTORY_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
 
 from cosfly_policy.controller import RecedingHorizonController
 from cosfly_policy.interface import Policy, Prediction, Window
 from cosfly_policy.tracker_core import predicted_history
 
 HISTORY_MODES = ("truth", "predicted")
+# Who labels (and, with expert_prob, flies) a visited step: the full privileged expert, or
+# the privileged causal correction of the policy's action prior (cosfly_sim.correction).
+TEACHERS = ("expert", "correction")
 BLACK_FRAMES = np.zeros((HISTORY_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH, 3), np.uint8)
 
 
@@ -184,10 +187,16 @@ class ClosedLoopRunner:
         rng: np.random.Generator | None = None,
         keep: bool = False,
         on_step: Callable[[int], None] | None = None,
+        teacher: str = "expert",
     ) -> EpisodeRun:
-        """Fly one episode. label: compute the expert's chunk at every visited step;
-        expert_prob: chance that the expert, not the policy, flies a step (DAgger's beta;
-        needs rng); keep: return the decisions (windows included) for aggregation."""
+        """Fly one episode. label: compute the teacher's chunk at every visited step;
+        expert_prob: chance that the teacher, not the policy, flies a step (DAgger's beta;
+        needs rng); keep: return the decisions (windows included) for aggregation.
+        teacher: "expert" (``env.expert_chunk``) or "correction" (``env.corrected_chunk``
+        of the policy's prior chunk: ``prediction.extra["prior"]`` where the policy has
+        one, else its own chunk; a failed decision's prior is a hold)."""
+        if teacher not in TEACHERS:
+            raise ValueError(f"teacher must be one of {TEACHERS}, got {teacher!r}")
         env = self.env
         window = self.start(spec)
         policy.reset()
@@ -199,7 +208,9 @@ class ClosedLoopRunner:
                     raise ValueError("non-finite or malformed answer")
             except Exception:  # the tracker's rule: any failed decision becomes a hold
                 pred = None
-            expert = env.expert_chunk() if (label or expert_prob > 0.0) else None
+            expert = None
+            if label or expert_prob > 0.0:
+                expert = env.expert_chunk() if teacher == "expert" else self._corrected(pred)
             by_expert = bool(expert_prob > 0.0 and rng is not None and rng.random() < expert_prob)
             truth = self.frames[-1].truth
             if by_expert:
@@ -225,6 +236,16 @@ class ClosedLoopRunner:
             collided_with=env.collided_with,
             decisions=decisions,
         )
+
+    def _corrected(self, pred: Prediction | None) -> np.ndarray:
+        prior = None if pred is None else pred.extra.get("prior")
+        if prior is not None:
+            base = np.asarray(prior.chunk, np.float64)
+        elif pred is not None:
+            base = np.asarray(pred.chunk, np.float64)
+        else:
+            base = np.zeros((ACTION_HORIZON, 4))
+        return self.env.corrected_chunk(base)
 
 
 def evenly_spaced(specs: list, count: int) -> list:

@@ -17,6 +17,7 @@ import numpy as np
 import pybullet as pb
 
 from .camera import DEFAULT_CAMERA, Camera, CameraIntrinsics
+from .correction import ChunkCorrector
 from .episode import EpisodeSpec, spec_problems
 from .expert import ExpertPlanner
 from .limits import FRAME_DT, FRAMES_PER_STEP
@@ -272,6 +273,14 @@ class TrackingEnv:
             raise RuntimeError("reset() before expert_chunk()")
         t_now = max(self.frame_index - 1, 0) * FRAME_DT
         return self.expert.plan(self.uav_pose, t_now, horizon, self.follower.state.velocity)
+
+    def corrected_chunk(self, chunk: np.ndarray) -> np.ndarray:
+        """(H, 4) the privileged, causal correction of ``chunk`` from the current UAV pose
+        (correction.py: the same path shifted to where it keeps the line of sight)."""
+        if self.expert is None:
+            raise RuntimeError("reset() before corrected_chunk()")
+        t_now = max(self.frame_index - 1, 0) * FRAME_DT
+        return ChunkCorrector(self.expert).correct(chunk, self.uav_pose, t_now)
 
     def expert_path(self) -> np.ndarray:
         """(F, 4) UAV poses of the expert rollout, one per planned frame."""

@@ -129,7 +129,7 @@ class ExpertPlanner:
         return PREROLL_S + k * STEP_DT
 
     # --- the cost-to-go ------------------------------------------------------------------
-    def _rays_free(self, origins: np.ndarray, goals: np.ndarray) -> np.ndarray:
+    def rays_free(self, origins: np.ndarray, goals: np.ndarray) -> np.ndarray:
         """(N, G) 1.0 where origin -> goal is not blocked 0.5 m before the goal.
         goals: (G, 3) shared by all origins, or (N, G, 3) per origin."""
         n = len(origins)
@@ -202,7 +202,7 @@ class ExpertPlanner:
                 [prev[0], prev[1], TARGET_Z],
             ]
         )
-        free = self._rays_free(nodes, goals)
+        free = self.rays_free(nodes, goals)
         cost = c.w_los * (1 - free[:, :3].mean(axis=1)) + c.w_mid * (1 - free[:, 3])
         return cost + self._shape_cost(nodes, tgt)
 
@@ -400,7 +400,7 @@ class ExpertPlanner:
         cand = np.concatenate([cand, np.full((len(cand), 1), z)], axis=1)
         ok = cand[:, 2] > self.heightmap.clearance_top(cand[:, :2]) + self.cfg.vertical_margin
         goals = np.array([[tgt[0], tgt[1], h] for h in (TARGET_Z, HEAD_Z, 0.12)])
-        free = self._rays_free(cand, goals).mean(axis=1)
+        free = self.rays_free(cand, goals).mean(axis=1)
         off_trail = np.linalg.norm(cand[:, :2] - trail[None, :], axis=1)
         score = free * 10 - off_trail * 0.1 - (~ok) * 100
         best = int(np.argmax(score))

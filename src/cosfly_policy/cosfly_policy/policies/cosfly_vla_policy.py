@@ -15,7 +15,7 @@ from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint
 from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
 from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
 from cosfly_policy.models.cosfly_vla.processing import PriorInputs, chunk_to_wire, process_window
-from cosfly_policy.policies.pursuit import PursuitPrior
+from cosfly_policy.policies.pursuit import PursuitConfig, PursuitPrior
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +38,9 @@ class CosFlyVLAPolicy:
     residual_scale: with an action prior, the chunk flown is prior + scale x the flow
                  expert's residual; None (default): the checkpoint metadata's
                  ``residual_scale``, else 1. 0 flies the prior alone (the ablation floor).
+    prior_config: the action prior's geometry (stand-off, view elevation, ...); None
+                 (default): the checkpoint metadata's ``prior_config`` fields over
+                 ``PursuitConfig()``'s defaults.
     num_threads: if set, ``torch.set_num_threads`` for this process. On a 2-core machine
                  shared with the simulator, 1 thread is much faster than 2: two OpenMP
                  threads competing with other busy processes stall at every barrier
@@ -58,6 +61,7 @@ class CosFlyVLAPolicy:
         num_threads: int | None = None,
         flow_source: str | None = None,
         residual_scale: float | None = None,
+        prior_config: PursuitConfig | None = None,
     ) -> None:
         if flow_source not in (None, "noise", "mean"):
             raise ValueError(f"flow_source: expected 'noise' or 'mean', got {flow_source!r}")
@@ -85,7 +89,9 @@ class CosFlyVLAPolicy:
         self.generator = torch.Generator(self.device)
         proc = self.model.config.processing
         uses_prior = proc.prior == "pursuit" or proc.target_features
-        self.prior = PursuitPrior() if uses_prior else None
+        if prior_config is None:
+            prior_config = PursuitConfig(**self.model.metadata.get("prior_config", {}))
+        self.prior = PursuitPrior(prior_config) if uses_prior else None
         self.reset()
 
     @property

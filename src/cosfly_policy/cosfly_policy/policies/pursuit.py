@@ -12,8 +12,14 @@ target's past positions (breadcrumbs) and flies to the point of that trail one s
 behind the target, measured along the trail, but never past a point from which the
 straight line of sight to the target would leave the trail corridor (``corridor_m``). At a
 corner that pulls the UAV up to the corner, where it sees down the new street, instead of
-leaving it behind a building. Yaw points the camera at the target's predicted position,
-and altitude goes to where the stand-off puts the target at the image centre.
+leaving it behind a building. Yaw points the camera at the target's predicted position.
+
+The prior follows closer and steeper than the paper's 28 m stand-off: 14 m along a line
+of sight 40 degrees below the horizon (10 m up, 10.7 m back; the target sits 15 degrees
+below the image centre, well inside the 59 degree vertical field of view). A steep, short
+line of sight passes over the parked cars, shelters and tree canopies that a long, shallow
+one runs into; on 48 train-suite episodes this took the prior from 62% to 88% SR
+(docs/model-card.md, "What was tried"), chosen on the train suite only.
 
 ``PursuitPrior`` is stateful (the trail and the track persist across the decisions of an
 episode); ``chunk(window)`` answers an (8, 4) map-frame chunk and ``target_estimate()``
@@ -26,16 +32,20 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from cosfly_sim.camera import DEFAULT_CAMERA
-from cosfly_sim.limits import ACTION_HORIZON, STANDOFF_M, STEP_DT, UAV_LIMITS, wrap_angle
+from cosfly_sim.limits import ACTION_HORIZON, STEP_DT, UAV_LIMITS, wrap_angle
 
 from cosfly_policy.interface import Prediction, Window
 from cosfly_policy.policies.servo import ServoConfig, ServoPolicy
 
+# Chosen on 48 evenly spaced train-suite episodes (downtown), never on a test suite: SR
+# 88% for 12-14 m at 0.62-0.70 rad, 83-88% for 16-18 m, 62% for the paper's 28 m at 25 deg.
+PRIOR_STANDOFF_M = 14.0
+PRIOR_VIEW_ELEVATION = 0.70
+
 
 @dataclass
 class PursuitConfig:
-    standoff_m: float = STANDOFF_M
+    standoff_m: float = PRIOR_STANDOFF_M  # slant distance to the target
     corridor_m: float = 2.5  # how far the line of sight may stray from the trail
     trail_spacing_m: float = 0.5  # breadcrumbs closer than this are merged
     trail_length_m: float = 80.0  # older breadcrumbs are forgotten
@@ -45,7 +55,7 @@ class PursuitConfig:
     gain: float = 0.8  # fraction of the way to the goal per step (momentum does the rest)
     altitude_gain: float = 0.5
     follow_trail: bool = True  # fly along the trail to the goal instead of cutting corners
-    camera_pitch: float = DEFAULT_CAMERA.pitch
+    view_elevation: float = PRIOR_VIEW_ELEVATION  # rad, line of sight below the horizon
 
 
 class PursuitPrior:
@@ -181,7 +191,7 @@ class PursuitPrior:
         xy, vel, hidden = est
         uav = np.asarray(window.poses[-1], np.float64).copy()
         track = self._servo.track
-        z_goal = track.z + c.standoff_m * math.sin(c.camera_pitch)  # target mid-image
+        z_goal = track.z + c.standoff_m * math.sin(c.view_elevation)
         horiz = math.sqrt(max(c.standoff_m**2 - (z_goal - track.z) ** 2, 1.0))
         lost = hidden > STEP_DT  # no visible frame in this window
         last_seen = track.xy

@@ -180,6 +180,12 @@ class ServoPolicy:
         for i in range(len(window.boxes)):
             if not bool(window.visible[i]):
                 continue  # an occluded target's box is not something a camera would see
+            if (
+                i > 0
+                and window.visible[i - 1]
+                and np.array_equal(window.boxes[i], window.boxes[i - 1])
+            ):
+                continue  # a repeat (predicted history tiles the last box): one measurement
             x1, y1, x2, y2 = (float(v) for v in window.boxes[i])
             h_px = (y2 - y1) * sy
             touches_edge = y1 <= 0.5 or y2 >= BOX_GRID - 0.5  # clipped: height is wrong

@@ -72,6 +72,10 @@ class DaggerConfig:
     egocentric: bool = True
     target_features: bool = True
     prior: str = "pursuit"
+    # Who labels the visited steps (runner.TEACHERS): "expert", the full privileged expert
+    # (its own 28 m strategy), or "correction", the prior's chunk shifted to where the map's
+    # ray tests keep the line of sight (cosfly_sim/correction.py; causal).
+    teacher: str = "expert"
 
     def model_config(self, base: CosFlyVLAConfig) -> CosFlyVLAConfig:
         cfg = CosFlyVLAConfig.from_dict(base.to_dict())
@@ -219,12 +223,20 @@ def v1_checkpoint() -> Path:
 
 
 def init_model(source: str, cfg: DaggerConfig) -> CosFlyVLA:
-    """A checkpoint carried over to the DAgger config (module docstring). One that already
-    has this layout (e.g. an earlier DAgger run's) is continued as it is."""
+    """A checkpoint carried over to the DAgger config (module docstring); one that already
+    has this layout (e.g. an earlier DAgger run's) keeps every weight. Either way, with a
+    prior the action expert's output layer starts at zero: a run starts from its prior."""
     old = load_checkpoint(source or v1_checkpoint())
     new_cfg = cfg.model_config(old.config)
-    if old.config.processing == new_cfg.processing:
-        return old
+    model = old if old.config.processing == new_cfg.processing else _carry_over(old, new_cfg)
+    if new_cfg.processing.prior != "none":
+        torch.nn.init.zeros_(model.action_expert.out.weight)
+        torch.nn.init.zeros_(model.action_expert.out.bias)
+    return model
+
+
+def _carry_over(old: CosFlyVLA, new_cfg: CosFlyVLAConfig) -> CosFlyVLA:
+    """Every weight of ``old`` that fits ``new_cfg``; new state columns start at zero."""
     model = CosFlyVLA(new_cfg)
     own = model.state_dict()
     for name, value in old.state_dict().items():
@@ -236,16 +248,20 @@ def init_model(source: str, cfg: DaggerConfig) -> CosFlyVLA:
             own[name].zero_()
             own[name][:, : value.shape[1]] = value
     model.load_state_dict(own)
-    if new_cfg.processing.prior != "none":
-        torch.nn.init.zeros_(model.action_expert.out.weight)
-        torch.nn.init.zeros_(model.action_expert.out.bias)
     model.normaliser = old.normaliser
     return model
 
 
+def prior_config() -> dict:
+    """The action prior's geometry the run flew and labelled with (checkpoint metadata)."""
+    from cosfly_policy.policies.pursuit import PursuitConfig
+
+    return asdict(PursuitConfig())
+
+
 def collect_episode(args: tuple) -> tuple[str, int, int]:
     """Worker: fly one episode, write its shard. -> (episode_id, samples, holds)."""
-    ckpt, spec_dict, beta, seed, shard = args
+    ckpt, spec_dict, beta, seed, shard, teacher = args
     torch.set_num_threads(1)
     from cosfly_sim.episode import EpisodeSpec
 
@@ -257,7 +273,7 @@ def collect_episode(args: tuple) -> tuple[str, int, int]:
     policy = CosFlyVLAPolicy(checkpoint=ckpt, flow_source="mean", seed=seed, residual_scale=1.0)
     runner = ClosedLoopRunner(render=True)
     try:
-        run = runner.fly(policy, spec, label=True, expert_prob=beta,
+        run = runner.fly(policy, spec, label=True, expert_prob=beta, teacher=teacher,
                          rng=np.random.default_rng(seed), keep=True)  # fmt: skip
     finally:
         runner.close()
@@ -344,7 +360,7 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
             shard = rdir / f"shard-{e:03d}-{spec.episode_id}"
             if not shard.exists():
                 jobs.append((str(ckpt), spec.to_dict(), beta, cfg.seed * 7919 + r * 101 + e,
-                             str(shard)))  # fmt: skip
+                             str(shard), cfg.teacher))  # fmt: skip
         t0 = time.monotonic()
         log.info("round %d: %d episodes to fly (beta %.2f) with %s", r, len(jobs), beta, ckpt)
         with mp.get_context("spawn").Pool(cfg.workers) as pool:
@@ -356,8 +372,8 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
         log.info("round %d: training on %d cached samples", r, len(cache))
         model = load_checkpoint(ckpt)
         stats = train_round(model, cache, cfg, r)
-        save_checkpoint(model, rdir / "checkpoint",
-                        {"stage": f"dagger-{r}", "flow_source": "mean", **stats})  # fmt: skip
+        save_checkpoint(model, rdir / "checkpoint", {"stage": f"dagger-{r}", "flow_source": "mean",
+                        "prior_config": prior_config(), "teacher": cfg.teacher, **stats})  # fmt: skip
         ckpt = rdir / "checkpoint"
         done.write_text(json.dumps({"round": r, "beta": beta, "samples": len(cache),
                                     "collect_s": round(collect_s, 1), **stats}, indent=1))  # fmt: skip
@@ -378,7 +394,17 @@ def retrain(cfg: DaggerConfig, cache_dir: Path, out: Path) -> Path:
     log.info("retrain: %d steps on %d cached decisions of %s", budget.steps_per_round,
              len(cache), cache_dir)  # fmt: skip
     stats = train_round(model, cache, budget, 0)
-    save_checkpoint(model, ckpt, {"stage": "dagger-retrain", "flow_source": "mean", **stats})
+    save_checkpoint(
+        model,
+        ckpt,
+        {
+            "stage": "dagger-retrain",
+            "flow_source": "mean",
+            "prior_config": prior_config(),
+            "teacher": cfg.teacher,
+            **stats,
+        },
+    )
     (out / "retrain.json").write_text(json.dumps({"cache": str(cache_dir), **asdict(cfg),
                                                   **stats}, indent=1))  # fmt: skip
     return ckpt

@@ -1,0 +1,102 @@
+"""The privileged, causal correction of a given chunk: DAgger's labeller for a student
+that predicts a residual over an action prior.
+
+The full expert (expert.py) flies its own strategy (a 28 m lattice chosen with the
+target's whole future), so its chunk differs from a prior's by large, multimodal amounts
+that depend on knowledge the student does not have. This labeller instead keeps the
+prior's chunk and asks only where nearby the same path would keep the line of sight: it
+shifts the whole chunk by one offset (along, sideways, up, in the UAV's heading frame),
+chosen from a small grid by the map's ray tests to where the target will be over the
+next steps, predicted at constant velocity from its last second of motion (causal: no
+knowledge of its future route), and it refuses offsets that come closer than a margin to
+the inflated obstacle map. The residual it labels is that offset, ramped in over the first
+two steps: small, low-dimensional, and caused by occluders the camera can see.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .expert import TARGET_Z, ExpertPlanner
+from .limits import STEP_DT, UAV_LIMITS, UavLimits
+from .pedestrians import HEAD_Z
+
+
+@dataclass(frozen=True)
+class CorrectionConfig:
+    along_m: tuple[float, ...] = (-3.0, 0.0, 3.0)
+    lateral_m: tuple[float, ...] = (-6.0, -3.0, 0.0, 3.0, 6.0)
+    vertical_m: tuple[float, ...] = (-2.0, 0.0, 2.0, 4.0)
+    step_weights: tuple[float, ...] = (1.0, 0.7, 0.5, 0.3)  # the next steps' visibility
+    w_offset: float = 0.03  # per metre of offset: stay on the prior when nothing is gained
+    clearance_m: float = 1.5  # above the inflated obstacle tops
+    max_altitude: float = 24.0
+    ramp: tuple[float, ...] = (0.6, 0.4)  # how the offset is spread over the first steps
+    motion_s: float = 1.0  # the target's velocity from its last this-many seconds
+
+
+class ChunkCorrector:
+    def __init__(
+        self,
+        planner: ExpertPlanner,
+        config: CorrectionConfig = CorrectionConfig(),
+        limits: UavLimits = UAV_LIMITS,
+    ) -> None:
+        self.planner = planner
+        self.cfg = config
+        self.limits = limits
+        self.offsets = np.array(
+            [(a, lat, dz) for a in config.along_m for lat in config.lateral_m
+             for dz in config.vertical_m], np.float64)  # fmt: skip
+
+    def target_forecast(self, t: float) -> np.ndarray:
+        """(K, 2) the target's xy over the next K steps, at its velocity of the last
+        ``motion_s`` seconds (causal)."""
+        now = self.planner.target_xy(t)
+        vel = (now - self.planner.target_xy(t - self.cfg.motion_s)) / self.cfg.motion_s
+        steps = np.arange(1, len(self.cfg.step_weights) + 1)[:, None] * STEP_DT
+        return now[None, :] + vel[None, :] * steps
+
+    def scores(self, chunk: np.ndarray, pose: np.ndarray, t: float) -> np.ndarray:
+        """(N,) the weighted visibility of each offset's path over the next K steps, less
+        its size; -inf where the shifted path is not clear of obstacles."""
+        c = self.cfg
+        k = len(c.step_weights)
+        yaw = float(pose[3])
+        fwd = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+        left = np.array([-fwd[1], fwd[0], 0.0])
+        up = np.array([0.0, 0.0, 1.0])
+        shift = self.offsets @ np.stack([fwd, left, up])  # (N, 3) map frame
+        path = np.asarray(pose[:3], np.float64) + np.cumsum(chunk[:k, :3], axis=0)  # (K, 3)
+        pos = path[None, :, :] + shift[:, None, :]  # (N, K, 3)
+        tgt = self.target_forecast(t)
+        goals = np.stack([np.c_[tgt, np.full(k, TARGET_Z)], np.c_[tgt, np.full(k, HEAD_Z)]], 1)
+        goals = np.broadcast_to(goals[None], (len(shift), k, 2, 3)).reshape(-1, 2, 3)
+        free = self.planner.rays_free(pos.reshape(-1, 3), goals).mean(1).reshape(-1, k)
+        top = self.planner.heightmap.clearance_top(pos[..., :2].reshape(-1, 2)).reshape(-1, k)
+        clear = ((pos[..., 2] > top + c.clearance_m) & (pos[..., 2] < c.max_altitude)).all(1)
+        score = free @ np.asarray(c.step_weights) - c.w_offset * np.linalg.norm(shift, axis=1)
+        return np.where(clear, score, -np.inf)
+
+    def correct(self, chunk: np.ndarray, pose: np.ndarray, t: float) -> np.ndarray:
+        """(H, 4) the chunk shifted by the best offset (the chunk itself if none is clear)."""
+        chunk = np.asarray(chunk, np.float64)
+        score = self.scores(chunk, np.asarray(pose, np.float64), t)
+        if not np.isfinite(score).any():
+            return chunk.copy()
+        yaw = float(pose[3])
+        a, lat, dz = self.offsets[int(np.argmax(score))]
+        shift = np.array([a * math.cos(yaw) - lat * math.sin(yaw),
+                          a * math.sin(yaw) + lat * math.cos(yaw), dz])  # fmt: skip
+        out = chunk.copy()
+        lim = self.limits
+        for j, frac in enumerate(self.cfg.ramp[: len(out)]):
+            out[j, :3] += frac * shift
+            n = float(np.hypot(out[j, 0], out[j, 1]))
+            if n > lim.max_step_xy:
+                out[j, :2] *= lim.max_step_xy / n
+            out[j, 2] = float(np.clip(out[j, 2], -lim.max_step_z, lim.max_step_z))
+        return out
