@@ -126,6 +126,28 @@ def test_a_converted_v1_checkpoint_starts_as_its_prior(converted):
     assert policy.config.processing.egocentric and policy.config.processing.prior == "pursuit"
 
 
+def test_the_prior_geometry_comes_from_the_checkpoint_metadata(converted, tmp_path):
+    """A checkpoint flies the prior it was exported with; the keyword overrides it."""
+    import json
+    import shutil
+
+    from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
+    from cosfly_policy.policies.pursuit import PursuitConfig, PursuitPolicy
+
+    path, window = converted
+    far = tmp_path / "far"
+    shutil.copytree(path, far)
+    doc = json.loads((far / "config.json").read_text())
+    doc["metadata"]["prior_config"] = {"standoff_m": 28.0, "view_elevation": 0.436}
+    (far / "config.json").write_text(json.dumps(doc))
+    v3_prior = PursuitConfig(standoff_m=28.0, view_elevation=0.436)
+    mine = CosFlyVLAPolicy(checkpoint=far, flow_source="mean").predict(window)
+    theirs = PursuitPolicy(v3_prior).predict(window)
+    np.testing.assert_allclose(mine.chunk, theirs.chunk, atol=1e-4)
+    near = CosFlyVLAPolicy(checkpoint=far, flow_source="mean", prior_config=PursuitConfig())
+    assert np.abs(near.predict(window).chunk[:, 2] - mine.chunk[:, 2]).max() > 0.1  # altitude
+
+
 def test_the_rl_actor_converts_actions_around_the_observed_prior(converted):
     import torch
     from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy

@@ -54,6 +54,14 @@ def _fly(launch, ros_node, suite, tracker_params: dict):
     ros_node.create_subscription(PoseStamped, "/cosfly/uav/pose", got["pose"].append, RELIABLE)
     ros_node.create_subscription(PathMsg, "/cosfly/expert/path", got["path"].append, LATCHED)
     tracker = launch("cosfly_policy", "tracker", params=tracker_params)
+    # The bridge starts once the tracker listens, so step 0's answer can go out before this
+    # node has matched the tracker's publisher (seen once under load: step 0 missing here,
+    # though the bridge flew it). Match first, let the handshake settle, then start.
+    matched = ros_node.spin_until(
+        lambda: ros_node.count_publishers("/cosfly/tracker/output") > 0, timeout=60
+    )
+    assert matched, tracker.log()
+    ros_node.spin_until(lambda: False, 0.5)
     bridge = launch(
         "cosfly_sim",
         "bridge",

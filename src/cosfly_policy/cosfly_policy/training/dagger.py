@@ -1,12 +1,14 @@
 """Closed-loop data aggregation (DAgger) with the privileged expert, over a sample cache.
 
 A round: fly the current CosFly-VLA policy on train-split episodes (runner.py), with the
-expert flying a step instead at rate beta_r = beta0 * decay^r; label every visited
-decision with the expert's chunk from that state; process each decision once into the
-exact tensors the model consumes (``SampleCache``: uint8 pixels, memory-mapped, no
-decoding at train time); then fine-tune on everything aggregated so far.
+teacher flying a step instead at rate beta_r = beta0 * decay^r; label every visited
+decision with the teacher's chunk from that state (``teacher``: the full privileged
+expert, or the causal correction of the policy's prior chunk, cosfly_sim/correction.py);
+process each decision once into the exact tensors the model consumes (``SampleCache``:
+uint8 pixels, memory-mapped, no decoding at train time); then fine-tune on everything
+aggregated so far.
 
-The model's action target is what ``processing.chunk_to_model`` makes of the expert's
+The model's action target is what ``processing.chunk_to_model`` makes of the teacher's
 chunk: the residual over the pursuit prior, in the heading frame, when the config asks
 for them. ``init_from`` turns a v1 checkpoint (map frame, no prior) into the new layout:
 every weight that fits is kept, the new state columns start at zero, and the action
@@ -417,6 +419,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", required=True, help="run folder (cache shards, checkpoints)")
     p.add_argument("--export", default=None, help="copy the final checkpoint here")
+    p.add_argument("--serve-residual-scale", type=float, default=None,
+                   help="with --export: the residual_scale the exported checkpoint is served "
+                   "with (metadata; default: 1, the residual as trained)")  # fmt: skip
     p.add_argument("--cache-from", default=None,
                    help="ablation: retrain on this run's cached decisions, fly nothing")  # fmt: skip
     defaults = DaggerConfig()
@@ -436,6 +441,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.pop("out"))
     export = args.pop("export")
     cache_from = args.pop("cache_from")
+    serve_scale = args.pop("serve_residual_scale")
     try:
         if cache_from:
             ckpt = retrain(DaggerConfig(**args), Path(cache_from), out)
@@ -450,6 +456,11 @@ def main(argv: list[str] | None = None) -> int:
         Path(export).mkdir(parents=True, exist_ok=True)
         for name in ("model.safetensors", "config.json"):
             shutil.copy2(ckpt / name, Path(export) / name)
+        if serve_scale is not None:
+            doc_path = Path(export) / "config.json"
+            doc = json.loads(doc_path.read_text())
+            doc["metadata"]["residual_scale"] = serve_scale
+            doc_path.write_text(json.dumps(doc, indent=1))
         log.info("exported %s -> %s", ckpt, export)
     print(f"final checkpoint: {ckpt}")
     return 0
