@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from cosfly_sim.correction import ChunkCorrector
-from cosfly_sim.limits import UAV_LIMITS
+from cosfly_sim.limits import FRAME_DT, UAV_LIMITS
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +37,7 @@ def test_correction_shifts_only_the_first_steps_inside_the_limits_and_never_lose
             moved += int(not np.allclose(label, prior))
         assert moved > 0  # under the canopies it does move
         # On the live state: the chosen offset scores best, at least as well as no offset.
-        pose, t = env.uav_pose, (env.frame_index - 1) * 0.5
+        pose, t = env.uav_pose, (env.frame_index - 1) * FRAME_DT
         chunk = run.decisions[-1].prediction.chunk.astype(np.float64)
         score = corrector.scores(chunk, pose, t)
         zero = int(np.flatnonzero((corrector.offsets == 0).all(1))[0])

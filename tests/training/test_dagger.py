@@ -114,6 +114,16 @@ def test_a_round_flies_trains_and_resumes(short_suite, tmp_path):
     stamp = (out / "round-0" / "done.json").stat().st_mtime_ns
     assert run(cfg, out) == ckpt
     assert (out / "round-0" / "done.json").stat().st_mtime_ns == stamp
+    # The export is served as asked and records the prior it was trained against.
+    from cosfly_policy.training.dagger import main
+
+    argv = ["--out", str(out), "--suite", str(suite_path), "--rounds", "1",
+            "--episodes-per-round", "1", "--steps-per-round", "3", "--batch-size", "2",
+            "--workers", "1", "--export", str(tmp_path / "served"), "--serve-residual-scale", "0"]  # fmt: skip
+    assert main(argv) == 0
+    served = load_checkpoint(tmp_path / "served")
+    assert served.metadata["residual_scale"] == 0.0 and served.metadata["stage"] == "dagger-0"
+    assert served.metadata["prior_config"]["standoff_m"] == 14.0
     cfg.lr = 1.0
     with pytest.raises(ValueError, match="different config"):
         run(cfg, out)

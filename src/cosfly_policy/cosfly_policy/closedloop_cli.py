@@ -19,6 +19,8 @@ import numpy as np
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from cosfly_policy.runner import TEACHERS
+
     p = argparse.ArgumentParser(
         prog="cosfly-closedloop",
         description="Fly a policy on evenly spaced suite episodes in-process and print SR, "
@@ -42,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="open loop: the expert flies, the policy answers every decision; "
                    "report the first waypoint's error against the expert's beside a "
                    "constant-velocity extrapolation of the pose history")  # fmt: skip
-    p.add_argument("--teacher", default=None, choices=("expert", "correction"),
+    p.add_argument("--teacher", default=None, choices=TEACHERS,
                    help="privileged teacher that flies every step instead of the policy "
                    "(correction: the policy's prior chunk corrected with the map's ray "
                    "tests, the DAgger labeller's upper bound); default: the policy flies")  # fmt: skip

@@ -105,6 +105,7 @@ class TrackingEnv:
         self.target: Pedestrian | None = None
         self.distractors: list[Pedestrian] = []
         self.expert: ExpertPlanner | None = None
+        self.corrector: ChunkCorrector | None = None
         self._names: dict[int, BodyInfo] = {}
         self._path_cache: dict[str, np.ndarray] = {}
         self._reuses = 0
@@ -166,6 +167,7 @@ class TrackingEnv:
             self.intrinsics,
             planned_frames=spec.planned_frames,
         )
+        self.corrector = ChunkCorrector(self.expert)
         self.frame_index = 0
         self.step_index = 0
         self.done = False
@@ -277,10 +279,10 @@ class TrackingEnv:
     def corrected_chunk(self, chunk: np.ndarray) -> np.ndarray:
         """(H, 4) the privileged, causal correction of ``chunk`` from the current UAV pose
         (correction.py: the same path shifted to where it keeps the line of sight)."""
-        if self.expert is None:
+        if self.corrector is None:
             raise RuntimeError("reset() before corrected_chunk()")
         t_now = max(self.frame_index - 1, 0) * FRAME_DT
-        return ChunkCorrector(self.expert).correct(chunk, self.uav_pose, t_now)
+        return self.corrector.correct(chunk, self.uav_pose, t_now)
 
     def expert_path(self) -> np.ndarray:
         """(F, 4) UAV poses of the expert rollout, one per planned frame."""

@@ -254,11 +254,13 @@ def _carry_over(old: CosFlyVLA, new_cfg: CosFlyVLAConfig) -> CosFlyVLA:
     return model
 
 
-def prior_config() -> dict:
-    """The action prior's geometry the run flew and labelled with (checkpoint metadata)."""
+def round_metadata(stage: str, cfg: DaggerConfig, stats: dict) -> dict:
+    """A trained checkpoint's metadata: how it is served (the flow mean) and the prior
+    geometry and teacher it was flown and labelled with."""
     from cosfly_policy.policies.pursuit import PursuitConfig
 
-    return asdict(PursuitConfig())
+    return {"stage": stage, "flow_source": "mean", "prior_config": asdict(PursuitConfig()),
+            "teacher": cfg.teacher, **stats}  # fmt: skip
 
 
 def collect_episode(args: tuple) -> tuple[str, int, int]:
@@ -374,8 +376,7 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
         log.info("round %d: training on %d cached samples", r, len(cache))
         model = load_checkpoint(ckpt)
         stats = train_round(model, cache, cfg, r)
-        save_checkpoint(model, rdir / "checkpoint", {"stage": f"dagger-{r}", "flow_source": "mean",
-                        "prior_config": prior_config(), "teacher": cfg.teacher, **stats})  # fmt: skip
+        save_checkpoint(model, rdir / "checkpoint", round_metadata(f"dagger-{r}", cfg, stats))
         ckpt = rdir / "checkpoint"
         done.write_text(json.dumps({"round": r, "beta": beta, "samples": len(cache),
                                     "collect_s": round(collect_s, 1), **stats}, indent=1))  # fmt: skip
@@ -396,17 +397,7 @@ def retrain(cfg: DaggerConfig, cache_dir: Path, out: Path) -> Path:
     log.info("retrain: %d steps on %d cached decisions of %s", budget.steps_per_round,
              len(cache), cache_dir)  # fmt: skip
     stats = train_round(model, cache, budget, 0)
-    save_checkpoint(
-        model,
-        ckpt,
-        {
-            "stage": "dagger-retrain",
-            "flow_source": "mean",
-            "prior_config": prior_config(),
-            "teacher": cfg.teacher,
-            **stats,
-        },
-    )
+    save_checkpoint(model, ckpt, round_metadata("dagger-retrain", cfg, stats))
     (out / "retrain.json").write_text(json.dumps({"cache": str(cache_dir), **asdict(cfg),
                                                   **stats}, indent=1))  # fmt: skip
     return ckpt
@@ -451,16 +442,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cosfly-train dagger: error: {exc}", file=sys.stderr)
         return 2
     if export:
-        import shutil
-
-        Path(export).mkdir(parents=True, exist_ok=True)
-        for name in ("model.safetensors", "config.json"):
-            shutil.copy2(ckpt / name, Path(export) / name)
-        if serve_scale is not None:
-            doc_path = Path(export) / "config.json"
-            doc = json.loads(doc_path.read_text())
-            doc["metadata"]["residual_scale"] = serve_scale
-            doc_path.write_text(json.dumps(doc, indent=1))
+        model = load_checkpoint(ckpt)
+        served = {} if serve_scale is None else {"residual_scale": serve_scale}
+        save_checkpoint(model, export, {**model.metadata, **served})
         log.info("exported %s -> %s", ckpt, export)
     print(f"final checkpoint: {ckpt}")
     return 0
