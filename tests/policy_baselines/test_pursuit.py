@@ -69,3 +69,20 @@ def test_yaw_turns_towards_a_target_off_the_axis():
     targets = [[20.0, 15.0 + 0.5 * i] for i in range(5)]
     pred = PursuitPolicy().predict(_window(0, [pose] * 5, targets))
     assert pred.chunk[0, 3] > math.radians(5)
+
+
+def test_flight_offset_translates_the_flight_line_beside_the_trail():
+    class BesidePrior(PursuitPrior):
+        def flight_offset(self, window, target_xy, target_vel):
+            return np.array([0.0, 4.0])  # 4 m to the left of a target walking along +x
+
+    targets = [[25.0 + 0.65 * i, 0.0] for i in range(5)]
+    poses = [[-20.0, 0.0, 12.8, 0.0]] * 5
+    on_trail, beside = PursuitPolicy(), PursuitPolicy()
+    beside.prior = BesidePrior()
+    a = on_trail.predict(_window(0, poses, targets)).chunk
+    b = beside.predict(_window(0, poses, targets)).chunk
+    assert abs(a[:, 1].sum()) < 0.5  # straight down the trail
+    # The same pursuit, flown along a line 4 m to the side (gain 0.8 per step gets there).
+    assert b[:, 1].sum() == pytest.approx(4.0, abs=0.5)
+    assert np.allclose(a[:, 0], b[:, 0], atol=0.6) and np.allclose(a[:, 2], b[:, 2])

@@ -58,6 +58,17 @@ def test_unseen_test_counts_and_grades(unseen):
     check_grades(unseen.episodes)
 
 
+def test_unseen_val_is_a_disjoint_development_split(unseen):
+    val = load_suite("unseen-val")
+    assert validate_suite("unseen-val") == []
+    counts = Counter((ep.map_family, ep.difficulty) for ep in val.episodes)
+    assert counts == {(f, g): 8 for f in UNSEEN_FAMILIES for g in ("Easy", "Medium", "Hard")}
+    check_grades(val.episodes)
+    # Tuning on it must leave unseen-test untouched: no shared map and no shared seed.
+    assert not {ep.map_seed for ep in val.episodes} & {ep.map_seed for ep in unseen.episodes}
+    assert not {ep.seed for ep in val.episodes} & {ep.seed for ep in unseen.episodes}
+
+
 def test_train_and_rl_suites_are_valid_and_use_seen_maps():
     for name in ("train", "rl"):
         assert validate_suite(name) == []

@@ -127,3 +127,26 @@ def test_a_round_flies_trains_and_resumes(short_suite, tmp_path):
     cfg.lr = 1.0
     with pytest.raises(ValueError, match="different config"):
         run(cfg, out)
+    # A retrain with scaled residual labels and the action loss alone: the box head gets no
+    # gradient (no weight decay here), the loss weights come back, and the checkpoint's
+    # normaliser decodes the scaled labels to the same wire chunk.
+    from cosfly_policy.models.cosfly_vla.processing import chunk_to_wire
+    from cosfly_policy.training.dagger import base_normaliser, init_model, retrain
+
+    scaled = DaggerConfig(suite=str(suite_path), rounds=1, steps_per_round=2, batch_size=2,
+                          weight_decay=0.0, label_scale=4.0, action_loss_only=True)  # fmt: skip
+    model = load_checkpoint(retrain(scaled, out, tmp_path / "scaled"))
+    fresh = init_model("", scaled)
+    assert model.metadata["label_scale"] == 4.0 and model.metadata["action_loss_only"]
+    assert model.config.loss.box == fresh.config.loss.box > 0.0
+    for a, b in zip(model.box_head.parameters(), fresh.box_head.parameters(), strict=True):
+        assert torch.equal(a, b)
+    pairs = zip(model.action_expert.parameters(), fresh.action_expert.parameters(), strict=True)
+    assert not all(torch.equal(a, b) for a, b in pairs)
+    label = stored_t.chunk[0]
+    pose = np.zeros(4)
+    wire = chunk_to_wire(label, pose, model.config.processing, None, base_normaliser(model.config))
+    again = chunk_to_wire(4.0 * label, pose, model.config.processing, None, model.normaliser)
+    assert np.allclose(wire, again, atol=1e-5)
+    with pytest.raises(ValueError, match="label_scale"):
+        init_model("", DaggerConfig(label_scale=0.0))

@@ -34,6 +34,7 @@ from .world.families import SEEN_FAMILY, UNSEEN_FAMILIES, family_names
 
 SEEN_MAPS = list(range(8))  # downtown maps shared by train, seen-test (the seen distribution)
 UNSEEN_MAPS = [100, 101, 102, 103]
+VAL_MAPS = [200, 201, 202, 203]  # unseen families, maps and seeds disjoint from unseen-test
 RL_MAPS = list(range(11))  # the paper's 11 RL maps, all of the seen family here
 
 # The shipped suites. Quotas fill per grade in candidate-seed order; "natural" keeps every
@@ -55,6 +56,20 @@ RECIPES: dict[str, list[dict]] = {
             first_seed=10000 + 1000 * i,
             biased=True,
             max_candidates=384,
+        )
+        for i, fam in enumerate(UNSEEN_FAMILIES)
+    ],
+    # Development split for the unseen families: choices that generalisation needs (the
+    # prior's geometry, teacher settings) are made here, so unseen-test stays untuned.
+    "unseen-val": [
+        dict(
+            suite="unseen-val",
+            family=fam,
+            maps=VAL_MAPS,
+            quota=(8, 8, 8),
+            first_seed=60000 + 1000 * i,
+            biased=True,
+            max_candidates=256,
         )
         for i, fam in enumerate(UNSEEN_FAMILIES)
     ],
@@ -153,8 +168,8 @@ def build(name: str, out: Path, workers: int) -> Suite:
             f"  {part['suite']}/{part['family']}: {len(got)} episodes, {json.dumps(stats)}",
             flush=True,
         )
-    if name == "unseen-test":  # one id sequence over the three families
-        number(specs, "unseen-test")
+    if name in ("unseen-test", "unseen-val"):  # one id sequence over the three families
+        number(specs, name)
     meta = {"recipe": parts, "wall_seconds": round(time.time() - t0, 1)}
     suite = Suite(name, SUITE_VERSION, specs, meta)
     suite.save(out)

@@ -196,6 +196,7 @@ class PursuitPrior:
         lost = hidden > STEP_DT  # no visible frame in this window
         last_seen = track.xy
         lim = UAV_LIMITS
+        beside = self.flight_offset(window, xy, vel)
         for k in range(ACTION_HORIZON):
             t_next = (k + 1) * STEP_DT
             target_next = xy + vel * max(min(t_next, c.max_extrapolation_s - hidden), 0.0)
@@ -204,8 +205,9 @@ class PursuitPrior:
             else:
                 trail = [*self.trail, target_next]
                 goal = self.goal(target_next, trail[:-1], horiz)
-            if c.follow_trail:
-                goal = self._along_trail(uav[:2], goal)
+            if c.follow_trail:  # along the trail (translated by the flight offset)
+                goal = self._along_trail(uav[:2] - beside, goal)
+            goal = goal + beside
             move = c.gain * (goal - uav[:2])
             n = float(np.hypot(*move))
             if n > lim.max_step_xy:
@@ -220,6 +222,12 @@ class PursuitPrior:
             out[k] = (move[0], move[1], dz, dyaw)
             uav = uav + out[k]
         return out
+
+    def flight_offset(self, window: Window, target_xy: np.ndarray, target_vel: np.ndarray):
+        """(2,) map-frame translation of the flight line from the trail: none here. The
+        extension point for placing the UAV beside the trail (bench/side_oracle.py places
+        it on the road or the block side with the map, to measure what a side is worth)."""
+        return np.zeros(2)
 
 
 class PursuitPolicy:

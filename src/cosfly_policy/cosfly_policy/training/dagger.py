@@ -30,7 +30,7 @@ import math
 import multiprocessing as mp
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -78,6 +78,14 @@ class DaggerConfig:
     # (its own 28 m strategy), or "correction", the prior's chunk shifted to where the map's
     # ray tests keep the line of sight (cosfly_sim/correction.py; causal).
     teacher: str = "expert"
+    # The residual is small against the flow's unit noise (label std 0.1-0.4 in the 5 m /
+    # 5 m / 2 m action scales), and the box loss dominates the shared, clipped gradient: an
+    # overfit test on 70 decisions fit dz with R^2 0.16 as trained, 0.99 with labels x4 and
+    # the action loss alone (docs/model-card.md). label_scale multiplies the model-space
+    # action labels (the checkpoint's normaliser divides its scales by it, so the policy
+    # decodes what it learnt); action_loss_only trains without the box and visibility terms.
+    label_scale: float = 1.0
+    action_loss_only: bool = False
 
     def model_config(self, base: CosFlyVLAConfig) -> CosFlyVLAConfig:
         cfg = CosFlyVLAConfig.from_dict(base.to_dict())
@@ -234,7 +242,20 @@ def init_model(source: str, cfg: DaggerConfig) -> CosFlyVLA:
     if new_cfg.processing.prior != "none":
         torch.nn.init.zeros_(model.action_expert.out.weight)
         torch.nn.init.zeros_(model.action_expert.out.bias)
+    model.normaliser = scaled_normaliser(model.config, cfg.label_scale)
     return model
+
+
+def scaled_normaliser(config: CosFlyVLAConfig, label_scale: float) -> ActionNormaliser:
+    """The action scales divided by ``label_scale`` (the cache stores labels in the
+    unscaled ones, ``base_normaliser``)."""
+    if not label_scale > 0:
+        raise ValueError(f"label_scale must be positive, got {label_scale}")
+    return ActionNormaliser(tuple(s / label_scale for s in config.scales.as_tuple()))
+
+
+def base_normaliser(config: CosFlyVLAConfig) -> ActionNormaliser:
+    return ActionNormaliser(config.scales.as_tuple())
 
 
 def _carry_over(old: CosFlyVLA, new_cfg: CosFlyVLAConfig) -> CosFlyVLA:
@@ -260,7 +281,8 @@ def round_metadata(stage: str, cfg: DaggerConfig, stats: dict) -> dict:
     from cosfly_policy.policies.pursuit import PursuitConfig
 
     return {"stage": stage, "flow_source": "mean", "prior_config": asdict(PursuitConfig()),
-            "teacher": cfg.teacher, **stats}  # fmt: skip
+            "teacher": cfg.teacher, "label_scale": cfg.label_scale,
+            "action_loss_only": cfg.action_loss_only, **stats}  # fmt: skip
 
 
 def collect_episode(args: tuple) -> tuple[str, int, int]:
@@ -289,8 +311,8 @@ def collect_episode(args: tuple) -> tuple[str, int, int]:
             continue
         inputs = process_window(d.window, cfg.processing, cfg.scales, prior)
         targets = make_targets(d.expert_chunk, d.truth_box, d.truth_visible)
-        targets.chunk = chunk_to_model(  # the residual / heading-frame form the model learns
-            d.expert_chunk, d.window.poses[-1], cfg.processing, prior, policy.model.normaliser
+        targets.chunk = chunk_to_model(  # the residual / heading-frame form, unscaled units
+            d.expert_chunk, d.window.poses[-1], cfg.processing, prior, base_normaliser(cfg)
         ).unsqueeze(0)
         samples.append(to_cached(inputs, targets) | raw_fields(d, prior))
         prompts.append(d.window.prompt)
@@ -300,6 +322,16 @@ def collect_episode(args: tuple) -> tuple[str, int, int]:
 
 
 def train_round(model: CosFlyVLA, cache: SampleCache, cfg: DaggerConfig, r: int) -> dict:
+    weights = model.config.loss
+    if cfg.action_loss_only:
+        model.config.loss = replace(weights, box=0.0, vis=0.0)
+    try:
+        return _train_steps(model, cache, cfg, r)
+    finally:
+        model.config.loss = weights
+
+
+def _train_steps(model: CosFlyVLA, cache: SampleCache, cfg: DaggerConfig, r: int) -> dict:
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + r)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     model.train()
@@ -310,6 +342,7 @@ def train_round(model: CosFlyVLA, cache: SampleCache, cfg: DaggerConfig, r: int)
             group["lr"] = lr
         rows = torch.randint(len(cache), (cfg.batch_size,), generator=gen).tolist()
         inputs, targets = cache.batch(rows)
+        targets.chunk = targets.chunk * cfg.label_scale
         out = model(inputs, targets, generator=gen)
         if not torch.isfinite(out.total):
             log.warning("round %d step %d: non-finite loss, batch skipped", r, step)

@@ -1,0 +1,104 @@
+"""What flying beside the walking line is worth, per map family: a diagnostic, not a policy.
+
+  python bench/side_oracle.py --suite unseen-val --episodes 72 --side block --offset 3 [--json F]
+
+The trail-pursuit prior (policies/pursuit.py) flies over the target's own trail. This script
+translates its flight line ``--offset`` metres sideways, to the side that the *map* says is
+the road (beyond the kerb) or the block (sidewalk, yards, facades), and scores it pixel-free
+with the in-process runner. It reads the map, so it answers a question about the cities
+("from which side of the walking line is the target seen?"), which tells whether a policy
+that cannot read the map could learn a side from the training family at all.
+
+Reported per family: SR, collisions and the mean occlusion rate (``occ_rate``), with the
+unshifted prior (``--offset 0``) as the baseline. docs/model-card.md has the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+
+import numpy as np
+
+
+def family_rows(runs) -> dict:
+    out: dict = defaultdict(lambda: {"episodes": 0, "sr": 0, "collisions": 0, "occ_rate": 0.0})
+    for family, metrics in runs:
+        row = out[family]
+        row["episodes"] += 1
+        row["sr"] += int(bool(metrics["sr"]))
+        row["collisions"] += int(bool(metrics["collision"]))
+        row["occ_rate"] += float(metrics["occ_rate"])
+    for row in out.values():
+        row["occ_rate"] = round(row["occ_rate"] / row["episodes"], 3)
+    return dict(out)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--suite", default="unseen-val")
+    parser.add_argument("--episodes", type=int, default=72)
+    parser.add_argument("--side", choices=["road", "block"], default="block")
+    parser.add_argument("--offset", type=float, default=3.0, help="metres beside the trail")
+    parser.add_argument("--json", default="", help="also write the result here")
+    args = parser.parse_args()
+
+    from cosfly_policy.policies.pursuit import PursuitPolicy, PursuitPrior
+    from cosfly_policy.runner import ClosedLoopRunner, evenly_spaced
+    from cosfly_sim.suites import load_suite
+
+    runner = ClosedLoopRunner(render=False)
+
+    def on_block(xy: np.ndarray) -> bool:
+        blocks = runner.env.world.layout.blocks.values()
+        return any(b.x0 <= xy[0] <= b.x1 and b.y0 <= xy[1] <= b.y1 for b in blocks)
+
+    class SideOraclePrior(PursuitPrior):
+        side = 0.0  # +1: left of the target's walking direction
+
+        def reset(self) -> None:
+            super().reset()
+            self.side = 0.0
+
+        def flight_offset(self, window, target_xy, target_vel):
+            speed = float(np.hypot(*target_vel))
+            if args.offset <= 0.0 or speed < 0.2:
+                return np.zeros(2)
+            left = np.array([-target_vel[1], target_vel[0]]) / speed
+            truth = np.asarray(runner.frames[-1].truth.target_pose[:2], np.float64)
+            probe = 1.0 + runner.env.world.layout.walk_offset  # past the kerb
+            blocks = on_block(truth + probe * left), on_block(truth - probe * left)
+            if blocks[0] != blocks[1]:  # a kerb on exactly one side: the road is there
+                self.side = (1.0 if blocks[0] else -1.0) * (1.0 if args.side == "block" else -1.0)
+            return self.side * args.offset * left
+
+    policy = PursuitPolicy()
+    policy.prior = SideOraclePrior()
+    runs = []
+    specs = evenly_spaced(list(load_suite(args.suite).episodes), args.episodes)
+    try:
+        for i, spec in enumerate(specs):
+            run = runner.fly(policy, spec)
+            runs.append((spec.map_family, run.metrics))
+            print(f"[{i + 1}/{len(specs)}] {spec.episode_id} {spec.map_family}: "
+                  f"SR {bool(run.metrics['sr'])} {run.collided_with}", flush=True)  # fmt: skip
+    finally:
+        runner.close()
+    report = {
+        "suite": args.suite, "episodes": len(specs), "side": args.side, "offset_m": args.offset,
+        "families": family_rows(runs),
+    }  # fmt: skip
+    for family, row in sorted(report["families"].items()):
+        print(f"{family:10s} SR {row['sr']}/{row['episodes']}  collisions {row['collisions']}"
+              f"  occ_rate {row['occ_rate']:.2f}")  # fmt: skip
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(report, fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
