@@ -116,7 +116,7 @@ def test_validation_names_episode_and_field(tmp_path):
 
 def test_cli_families(capsys):
     assert suite_main(["families"]) == 0
-    assert capsys.readouterr().out.strip() == "downtown,smalltown,suburb,alleys"
+    assert capsys.readouterr().out.strip() == "downtown,smalltown,suburb,alleys,downtown-mixed"
 
 
 def test_cli_generate_grades_and_writes_a_valid_suite(tmp_path):
@@ -151,3 +151,26 @@ def test_shipped_episode_regenerates_from_its_seed(seen):
         ep.occ_streak_s,
     )
     assert again.prompt == ep.prompt
+
+
+def building_heights(layout) -> np.ndarray:
+    return np.array([p.parts[0].size[2] * 2 for p in layout.props if p.kind == "building"])
+
+
+def test_train_mixed_widens_the_seen_grid_and_stays_off_the_test_maps(seen, unseen):
+    from cosfly_sim.world.layout import generate_layout
+
+    assert validate_suite("train-mixed") == []
+    mixed = load_suite("train-mixed")
+    assert {ep.map_family for ep in mixed.episodes} == {"downtown-mixed"}
+    check_grades(mixed.episodes)
+    test_maps = {(ep.map_family, ep.map_seed) for ep in [*seen.episodes, *unseen.episodes]}
+    assert not {(ep.map_family, ep.map_seed) for ep in mixed.episodes} & test_maps
+    # The same grid as downtown, with low houses beside the towers and more open lots.
+    town, wide = generate_layout("downtown", 300), generate_layout("downtown-mixed", 300)
+    assert len(wide.blocks) == len(town.blocks)
+    assert wide.params.road_width == town.params.road_width
+    low_town, low_wide = (float(np.mean(building_heights(x) < 12.0)) for x in (town, wide))
+    assert low_town == 0.0 and low_wide > 0.3
+    assert building_heights(wide).max() > 30.0
+    assert len(building_heights(wide)) < len(building_heights(town))

@@ -85,7 +85,7 @@ def test_a_round_flies_trains_and_resumes(short_suite, tmp_path):
     from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint
     from cosfly_policy.training.dagger import DaggerConfig, SampleCache, run
 
-    suite_path, _ = short_suite
+    suite_path, specs = short_suite
     cfg = DaggerConfig(suite=str(suite_path), rounds=1, episodes_per_round=1,
                        steps_per_round=3, batch_size=2, workers=1)  # fmt: skip
     out = tmp_path / "dagger"
@@ -150,3 +150,38 @@ def test_a_round_flies_trains_and_resumes(short_suite, tmp_path):
     assert np.allclose(wire, again, atol=1e-5)
     with pytest.raises(ValueError, match="label_scale"):
         init_model("", DaggerConfig(label_scale=0.0))
+    # Several runs' caches train together (--cache-from A,B); a folder without shards is
+    # refused by name.
+    assert len(SampleCache([out, out])) == 2 * done["samples"]
+    with pytest.raises(ValueError, match="no cached decisions .*empty"):
+        retrain(scaled, [tmp_path / "empty"], tmp_path / "none")
+    # The fair baseline: the OpenVLA-style token head retrained on the same decisions over
+    # the same init, reading the same prior; a decoder that answers the bin nearest zero
+    # flies the prior's chunk, step by step.
+    from cosfly_policy.policies import make_policy
+    from cosfly_policy.policies.pursuit import PursuitPolicy
+    from cosfly_policy.runner import ClosedLoopRunner
+
+    tokens = DaggerConfig(suite=str(suite_path), rounds=1, steps_per_round=2, batch_size=2,
+                          head="tokens")  # fmt: skip
+    policy = make_policy("openvla-style", checkpoint=retrain(tokens, out, tmp_path / "tokens"))
+    assert policy.model.config.vla.processing == init_model("", tokens).config.processing
+    assert policy.model.metadata["head"] == "tokens" and policy.prior is not None
+    zero_bin = int(policy.model.tokenizer.to_bins(torch.zeros(1)))
+    torch.nn.init.zeros_(policy.model.decoder.out.weight)
+    with torch.no_grad():
+        policy.model.decoder.out.bias.zero_()[zero_bin] = 10.0
+    spec = specs[0]
+    runner = ClosedLoopRunner(render=True)
+    try:
+        flown = runner.fly(policy, spec, keep=True)
+        prior = runner.fly(PursuitPolicy(), spec, keep=True)
+    finally:
+        runner.close()
+    assert len(flown.decisions) == len(prior.decisions) > 0
+    for a, b in zip(flown.decisions, prior.decisions, strict=True):
+        assert np.allclose(a.prediction.chunk, b.prediction.chunk, atol=0.05)
+    with pytest.raises(ValueError, match="label_scale 1"):
+        retrain(DaggerConfig(head="tokens", label_scale=4.0), out, tmp_path / "bad")
+    with pytest.raises(ValueError, match="retrain on cached decisions only"):
+        run(DaggerConfig(head="tokens"), tmp_path / "no-flights")

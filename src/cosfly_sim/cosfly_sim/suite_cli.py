@@ -35,6 +35,7 @@ from .world.families import SEEN_FAMILY, UNSEEN_FAMILIES, family_names
 SEEN_MAPS = list(range(8))  # downtown maps shared by train, seen-test (the seen distribution)
 UNSEEN_MAPS = [100, 101, 102, 103]
 VAL_MAPS = [200, 201, 202, 203]  # unseen families, maps and seeds disjoint from unseen-test
+MIXED_MAPS = [300, 301, 302, 303, 304, 305, 306, 307]  # the training-only widened family
 RL_MAPS = list(range(11))  # the paper's 11 RL maps, all of the seen family here
 
 # The shipped suites. Quotas fill per grade in candidate-seed order; "natural" keeps every
@@ -75,6 +76,16 @@ RECIPES: dict[str, list[dict]] = {
     ],
     "train": [
         dict(suite="train", family=SEEN_FAMILY, maps=SEEN_MAPS, natural=200, first_seed=20000)
+    ],
+    # Training data in which the open side of the walking line varies (families.py).
+    "train-mixed": [
+        dict(
+            suite="train-mixed",
+            family="downtown-mixed",
+            maps=MIXED_MAPS,
+            natural=96,
+            first_seed=70000,
+        )
     ],
     "rl": [
         dict(suite="rl-train", family=SEEN_FAMILY, maps=RL_MAPS, natural=440, first_seed=30000),

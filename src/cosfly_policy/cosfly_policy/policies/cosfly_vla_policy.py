@@ -12,12 +12,42 @@ from cosfly_sim.limits import BOX_GRID
 
 from cosfly_policy.interface import Prediction, Window
 from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint
-from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
+from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig, ProcessingConfig
 from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
 from cosfly_policy.models.cosfly_vla.processing import PriorInputs, chunk_to_wire, process_window
 from cosfly_policy.policies.pursuit import PursuitConfig, PursuitPrior
 
 log = logging.getLogger(__name__)
+
+
+def action_prior(
+    processing: ProcessingConfig, metadata: dict, prior_config: PursuitConfig | None = None
+) -> PursuitPrior | None:
+    """The trail-pursuit prior a model with this processing reads (its chunk, or only its
+    target estimate), or None; its geometry from ``prior_config``, else the checkpoint
+    metadata's ``prior_config`` fields over ``PursuitConfig()``'s defaults."""
+    if processing.prior != "pursuit" and not processing.target_features:
+        return None
+    if prior_config is None:
+        prior_config = PursuitConfig(**metadata.get("prior_config", {}))
+    return PursuitPrior(prior_config)
+
+
+def read_prior(
+    prior: PursuitPrior | None, window: Window, processing: ProcessingConfig, horizon: int
+) -> PriorInputs | None:
+    """Advance the prior's track with this window; what the model reads of it."""
+    if prior is None:
+        return None
+    prior.update(window)
+    est = prior.target_estimate(window.stamp)
+    if est is None:
+        return PriorInputs.empty()
+    if processing.prior == "pursuit":
+        chunk = prior.chunk(window).astype(np.float64)
+    else:
+        chunk = np.zeros((horizon, 4))
+    return PriorInputs(chunk, est[0], est[1], float(est[2]), True)
 
 
 class CosFlyVLAPolicy:
@@ -87,11 +117,7 @@ class CosFlyVLAPolicy:
             log.info("cosfly-vla: loaded %s (flow_source %s)", checkpoint, self.flow_source)
         self.flow_steps = flow_steps or self.model.config.action_expert.flow_steps
         self.generator = torch.Generator(self.device)
-        proc = self.model.config.processing
-        uses_prior = proc.prior == "pursuit" or proc.target_features
-        if prior_config is None:
-            prior_config = PursuitConfig(**self.model.metadata.get("prior_config", {}))
-        self.prior = PursuitPrior(prior_config) if uses_prior else None
+        self.prior = action_prior(self.config.processing, self.model.metadata, prior_config)
         self.reset()
 
     @property
@@ -111,17 +137,8 @@ class CosFlyVLAPolicy:
 
     def prior_inputs(self, window: Window) -> PriorInputs | None:
         """Advance the prior's track with this window; what the model reads of it."""
-        if self.prior is None:
-            return None
-        self.prior.update(window)
-        est = self.prior.target_estimate(window.stamp)
-        if est is None:
-            return PriorInputs.empty()
-        if self.config.processing.prior == "pursuit":
-            chunk = self.prior.chunk(window).astype(np.float64)
-        else:
-            chunk = np.zeros((self.config.action_expert.horizon, 4))
-        return PriorInputs(chunk, est[0], est[1], float(est[2]), True)
+        horizon = self.config.action_expert.horizon
+        return read_prior(self.prior, window, self.config.processing, horizon)
 
     def predict(self, window: Window) -> Prediction:
         """Raises ValueError on a malformed window (callers hold); a non-finite model answer

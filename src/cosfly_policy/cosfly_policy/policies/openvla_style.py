@@ -58,8 +58,15 @@ from cosfly_policy.models.cosfly_vla.losses import (
 )
 from cosfly_policy.models.cosfly_vla.modeling import ModelOutput
 from cosfly_policy.models.cosfly_vla.pick import gather_positions
-from cosfly_policy.models.cosfly_vla.processing import ModelInputs, Targets, process_window
+from cosfly_policy.models.cosfly_vla.processing import (
+    ModelInputs,
+    Targets,
+    chunk_to_wire,
+    process_window,
+)
 from cosfly_policy.policies.action_tokenizer import ActionTokenizer
+from cosfly_policy.policies.cosfly_vla_policy import action_prior, read_prior
+from cosfly_policy.policies.pursuit import PursuitConfig
 
 FORMAT = "cosfly-openvla-style"
 
@@ -163,6 +170,7 @@ class OpenVLAStyle(nn.Module):
         self.vis_head = VisibilityHead(dc, vla.heads.hidden_size)
         self.tokenizer = ActionTokenizer(config.decoder.num_bins, vla.scales.as_tuple())
         self.normaliser = self.tokenizer.normaliser
+        self.metadata: dict[str, Any] = {}  # a loaded checkpoint's (stage, prior geometry)
 
     @property
     def device(self) -> torch.device:
@@ -181,8 +189,11 @@ class OpenVLAStyle(nn.Module):
             for kind in META_QUERY_KINDS
         }
 
-    def forward(self, inputs: ModelInputs, targets: Targets) -> LossOutput:
-        """SFT losses: per-sample mean token CE (as L_act), L1 + GIoU, BCE."""
+    def forward(
+        self, inputs: ModelInputs, targets: Targets, generator: torch.Generator | None = None
+    ) -> LossOutput:
+        """SFT losses: per-sample mean token CE (as L_act), L1 + GIoU, BCE. ``generator`` is
+        accepted for CosFlyVLA.forward's signature; the token loss draws no noise."""
         z = self._encode(inputs)
         dev = self.device
         tokens = self.tokenizer.to_bins(targets.chunk.to(dev)).flatten(1)  # (B, 32)
@@ -215,23 +226,39 @@ class OpenVLAStyle(nn.Module):
 
 
 class OpenVLAStylePolicy:
-    """interface.Policy over an OpenVLAStyle model."""
+    """interface.Policy over an OpenVLAStyle model. With a processing config that reads the
+    pursuit prior (a DAgger retrain, ``cosfly-train dagger --head tokens``), the tokens are
+    the residual over the prior in the heading frame, as for CosFly-VLA."""
 
     name = "openvla-style"
 
-    def __init__(self, model: OpenVLAStyle, device: str | torch.device = "cpu") -> None:
+    def __init__(
+        self,
+        model: OpenVLAStyle,
+        device: str | torch.device = "cpu",
+        prior_config: PursuitConfig | None = None,
+    ) -> None:
         self.model = model.to(device).eval()
+        vla = model.config.vla
+        self.prior = action_prior(vla.processing, model.metadata, prior_config)
 
     def reset(self) -> None:
-        """Stateless between decisions."""
+        if self.prior is not None:
+            self.prior.reset()
 
     def predict(self, window: Window) -> Prediction:
         cfg = self.model.config.vla
-        inputs = process_window(window, cfg.processing, cfg.scales)
+        prior = read_prior(self.prior, window, cfg.processing, cfg.action_expert.horizon)
+        inputs = process_window(window, cfg.processing, cfg.scales, prior)
         out = self.model.sample(inputs)
-        chunk = self.model.normaliser.to_wire(out.chunk[0].cpu())
+        chunk = chunk_to_wire(
+            out.chunk[0].cpu(), window.poses[-1], cfg.processing, prior, self.model.normaliser
+        )
         box = (out.box[0].cpu().double().numpy() * BOX_GRID).astype(np.float32)
-        return Prediction(box=box, visibility=float(out.visibility[0]), chunk=chunk)
+        pred = Prediction(box=box, visibility=float(out.visibility[0]), chunk=chunk)
+        if not pred.is_finite():
+            return Prediction.hold("non-finite model output")
+        return pred
 
 
 # -- checkpoints ------------------------------------------------------------------------
@@ -278,4 +305,5 @@ def load_openvla_checkpoint(
     skip = _reloadable_keys(model)
     own = {k: v for k, v in model.state_dict().items() if k not in skip}
     model.load_state_dict(read_weights(path, own), strict=False)
+    model.metadata = dict(doc.get("metadata") or {})
     return model.to(device)

@@ -86,6 +86,10 @@ class DaggerConfig:
     # decodes what it learnt); action_loss_only trains without the box and visibility terms.
     label_scale: float = 1.0
     action_loss_only: bool = False
+    # "tokens": the OpenVLA-style baseline's head (256-bin action tokens, policies/
+    # openvla_style.py) on this init's backbone, connectors and box / visibility heads, so
+    # that a retrain on the same decisions compares the heads alone (retrain only).
+    head: str = "flow"
 
     def model_config(self, base: CosFlyVLAConfig) -> CosFlyVLAConfig:
         cfg = CosFlyVLAConfig.from_dict(base.to_dict())
@@ -143,16 +147,21 @@ def write_shard(path: Path, samples: list[dict[str, np.ndarray]], prompts: list[
 
 
 class SampleCache:
-    """Every shard under ``root`` (``*/shard-*``), memory-mapped.
+    """Every shard under ``root`` (``round-*/shard-*``; a list of run folders: all of
+    theirs, in that order), memory-mapped.
 
     ``model_config``: rebuild the state rows and the action target from the shards' wire
     records for this config (an ablation's parameterisation) instead of reading the
     stored ones."""
 
-    def __init__(self, root: Path, model_config: CosFlyVLAConfig | None = None) -> None:
+    def __init__(
+        self, root: Path | list[Path], model_config: CosFlyVLAConfig | None = None
+    ) -> None:
         self.model_config = model_config
         self.shards = []
-        for path in sorted(Path(root).glob("round-*/shard-*")):
+        roots = root if isinstance(root, list) else [root]
+        paths = [path for r in roots for path in sorted(Path(r).glob("round-*/shard-*"))]
+        for path in paths:
             if path.name.endswith(".tmp"):
                 continue
             try:
@@ -281,7 +290,7 @@ def round_metadata(stage: str, cfg: DaggerConfig, stats: dict) -> dict:
     from cosfly_policy.policies.pursuit import PursuitConfig
 
     return {"stage": stage, "flow_source": "mean", "prior_config": asdict(PursuitConfig()),
-            "teacher": cfg.teacher, "label_scale": cfg.label_scale,
+            "teacher": cfg.teacher, "label_scale": cfg.label_scale, "head": cfg.head,
             "action_loss_only": cfg.action_loss_only, **stats}  # fmt: skip
 
 
@@ -322,13 +331,26 @@ def collect_episode(args: tuple) -> tuple[str, int, int]:
 
 
 def train_round(model: CosFlyVLA, cache: SampleCache, cfg: DaggerConfig, r: int) -> dict:
-    weights = model.config.loss
+    owner = model.config if isinstance(model, CosFlyVLA) else model.config.vla  # token head
+    weights = owner.loss
     if cfg.action_loss_only:
-        model.config.loss = replace(weights, box=0.0, vis=0.0)
+        owner.loss = replace(weights, box=0.0, vis=0.0)
     try:
         return _train_steps(model, cache, cfg, r)
     finally:
-        model.config.loss = weights
+        owner.loss = weights
+
+
+def token_head_over(model: CosFlyVLA):
+    """The OpenVLA-style model on ``model``'s config, with every weight they share
+    (backbone, connectors, box and visibility heads) copied; the token decoder is new."""
+    from cosfly_policy.policies.openvla_style import OpenVLAStyle, OpenVLAStyleConfig
+
+    tokens = OpenVLAStyle(OpenVLAStyleConfig(vla=CosFlyVLAConfig.from_dict(model.config.to_dict())))
+    own = tokens.state_dict()
+    shared = {k: v for k, v in model.state_dict().items() if k in own and own[k].shape == v.shape}
+    tokens.load_state_dict({**own, **shared})
+    return tokens
 
 
 def _train_steps(model: CosFlyVLA, cache: SampleCache, cfg: DaggerConfig, r: int) -> dict:
@@ -371,6 +393,8 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
 
     from cosfly_policy.runner import evenly_spaced
 
+    if cfg.head != "flow":
+        raise ValueError(f"head {cfg.head}: a retrain on cached decisions only (--cache-from)")
     out.mkdir(parents=True, exist_ok=True)
     stored = out / "dagger_config.json"
     if stored.exists() and json.loads(stored.read_text()) != asdict(cfg):
@@ -417,21 +441,36 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
     return ckpt
 
 
-def retrain(cfg: DaggerConfig, cache_dir: Path, out: Path) -> Path:
-    """An ablation on another run's decisions: the same init and step budget
+def retrain(cfg: DaggerConfig, cache_dir: Path | list[Path], out: Path) -> Path:
+    """An ablation on other runs' decisions: the same init and step budget
     (rounds x steps_per_round), this config's parameterisation, no new flights."""
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint"
     if (ckpt / "config.json").exists():
         return ckpt
+    if cfg.head not in ("flow", "tokens"):
+        raise ValueError(f"head: expected 'flow' or 'tokens', got {cfg.head!r}")
+    if cfg.head == "tokens" and cfg.label_scale != 1.0:
+        raise ValueError("head tokens: the bins cover the unscaled range; use label_scale 1")
     model = init_model(cfg.init_from, cfg)
     cache = SampleCache(cache_dir, model_config=model.config)
+    if cfg.head == "tokens":
+        model = token_head_over(model)
+    if not len(cache):
+        raise ValueError(f"no cached decisions (round-*/shard-*) under {cache_dir}")
     budget = DaggerConfig(**{**asdict(cfg), "steps_per_round": cfg.rounds * cfg.steps_per_round})
     log.info("retrain: %d steps on %d cached decisions of %s", budget.steps_per_round,
              len(cache), cache_dir)  # fmt: skip
     stats = train_round(model, cache, budget, 0)
-    save_checkpoint(model, ckpt, round_metadata("dagger-retrain", cfg, stats))
-    (out / "retrain.json").write_text(json.dumps({"cache": str(cache_dir), **asdict(cfg),
+    meta = round_metadata("dagger-retrain", cfg, stats)
+    if cfg.head == "tokens":
+        from cosfly_policy.policies.openvla_style import save_openvla_checkpoint
+
+        save_openvla_checkpoint(model, ckpt, meta)
+    else:
+        save_checkpoint(model, ckpt, meta)
+    caches = [str(c) for c in (cache_dir if isinstance(cache_dir, list) else [cache_dir])]
+    (out / "retrain.json").write_text(json.dumps({"cache": caches, **asdict(cfg),
                                                   **stats}, indent=1))  # fmt: skip
     return ckpt
 
@@ -447,7 +486,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --export: the residual_scale the exported checkpoint is served "
                    "with (metadata; default: 1, the residual as trained)")  # fmt: skip
     p.add_argument("--cache-from", default=None,
-                   help="ablation: retrain on this run's cached decisions, fly nothing")  # fmt: skip
+                   help="retrain on these runs' cached decisions (comma-separated run "
+                        "folders), fly nothing")  # fmt: skip
     defaults = DaggerConfig()
     for name, value in asdict(defaults).items():
         kind = type(value)
@@ -468,16 +508,26 @@ def main(argv: list[str] | None = None) -> int:
     serve_scale = args.pop("serve_residual_scale")
     try:
         if cache_from:
-            ckpt = retrain(DaggerConfig(**args), Path(cache_from), out)
+            caches = [Path(c) for c in cache_from.split(",") if c]
+            ckpt = retrain(DaggerConfig(**args), caches, out)
         else:
             ckpt = run(DaggerConfig(**args), out)
     except ValueError as exc:
         print(f"cosfly-train dagger: error: {exc}", file=sys.stderr)
         return 2
     if export:
-        model = load_checkpoint(ckpt)
         served = {} if serve_scale is None else {"residual_scale": serve_scale}
-        save_checkpoint(model, export, {**model.metadata, **served})
+        if args["head"] == "tokens":
+            from cosfly_policy.policies.openvla_style import (
+                load_openvla_checkpoint,
+                save_openvla_checkpoint,
+            )
+
+            model = load_openvla_checkpoint(ckpt)
+            save_openvla_checkpoint(model, export, {**model.metadata, **served})
+        else:
+            model = load_checkpoint(ckpt)
+            save_checkpoint(model, export, {**model.metadata, **served})
         log.info("exported %s -> %s", ckpt, export)
     print(f"final checkpoint: {ckpt}")
     return 0

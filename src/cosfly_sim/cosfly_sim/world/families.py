@@ -6,7 +6,7 @@ unseen families differ in layout and occluder statistics (the Town01/03/05 role)
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 
 @dataclass(frozen=True)
@@ -134,13 +134,30 @@ FAMILIES: dict[str, FamilyParams] = {
     ),
 }
 
+# A training-only widening of the seen family: downtown's grid, roads and sidewalks, with
+# the lots drawn from a wider range (low houses set back beside towers at the kerb, more
+# yards, broader street trees), so that which side of the walking line is open varies
+# within one map. It exists for the student's training data; no test suite uses it.
+FAMILIES["downtown-mixed"] = replace(
+    FAMILIES["downtown"],
+    name="downtown-mixed",
+    building_height=(5.0, 55.0),
+    building_fill=0.7,
+    setback=(0.0, 8.0),
+    street_tree_spacing=9.0,
+    tree_prob=0.75,
+    street_tree_radius=(1.3, 3.2),
+    palette=DOWNTOWN_PALETTE + HOUSE_PALETTE,
+)
+
 SEEN_FAMILY = "downtown"
 UNSEEN_FAMILIES = ("smalltown", "suburb", "alleys")
+TRAINING_FAMILIES = (SEEN_FAMILY, "downtown-mixed")
 
 
 def family_names() -> list[str]:
-    """All family names, the seen family first."""
-    return [SEEN_FAMILY, *UNSEEN_FAMILIES]
+    """All family names: the seen family, the unseen ones, then the training-only ones."""
+    return list(FAMILIES)
 
 
 def get_family(name: str) -> FamilyParams:
