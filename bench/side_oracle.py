@@ -9,30 +9,17 @@ with the in-process runner. It reads the map, so it answers a question about the
 ("from which side of the walking line is the target seen?"), which tells whether a policy
 that cannot read the map could learn a side from the training family at all.
 
-Reported per family: SR, collisions and the mean occlusion rate (``occ_rate``), with the
-unshifted prior (``--offset 0``) as the baseline. docs/model-card.md has the figures.
+``--json`` writes one row per episode (``episode_id``, ``sr``, ``collision``, ``occ_rate``,
+...), which ``scripts/family_table.py`` tabulates per family beside the unshifted prior
+(``--offset 0``). docs/model-card.md and docs/benchmarks.md have the figures.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from collections import defaultdict
 
 import numpy as np
-
-
-def family_rows(runs) -> dict:
-    out: dict = defaultdict(lambda: {"episodes": 0, "sr": 0, "collisions": 0, "occ_rate": 0.0})
-    for family, metrics in runs:
-        row = out[family]
-        row["episodes"] += 1
-        row["sr"] += int(bool(metrics["sr"]))
-        row["collisions"] += int(bool(metrics["collision"]))
-        row["occ_rate"] += float(metrics["occ_rate"])
-    for row in out.values():
-        row["occ_rate"] = round(row["occ_rate"] / row["episodes"], 3)
-    return dict(out)
 
 
 def main() -> int:
@@ -82,21 +69,18 @@ def main() -> int:
     try:
         for i, spec in enumerate(specs):
             run = runner.fly(policy, spec)
-            runs.append((spec.map_family, run.metrics))
+            runs.append({"episode_id": spec.episode_id, **run.metrics})
             print(f"[{i + 1}/{len(specs)}] {spec.episode_id} {spec.map_family}: "
                   f"SR {bool(run.metrics['sr'])} {run.collided_with}", flush=True)  # fmt: skip
     finally:
         runner.close()
-    report = {
-        "suite": args.suite, "episodes": len(specs), "side": args.side, "offset_m": args.offset,
-        "families": family_rows(runs),
-    }  # fmt: skip
-    for family, row in sorted(report["families"].items()):
-        print(f"{family:10s} SR {row['sr']}/{row['episodes']}  collisions {row['collisions']}"
-              f"  occ_rate {row['occ_rate']:.2f}")  # fmt: skip
+    sr, coll = (sum(bool(r[k]) for r in runs) for k in ("sr", "collision"))
+    print(f"SR {sr}/{len(runs)}  collisions {coll}")
     if args.json:
+        report = {"suite": args.suite, "side": args.side, "offset_m": args.offset,
+                  "episodes": runs}  # fmt: skip
         with open(args.json, "w") as fh:
-            json.dump(report, fh, indent=1)
+            json.dump(report, fh, indent=1, default=float)
     return 0
 
 

@@ -2,7 +2,7 @@
 """SR, collisions and occlusion rate per map family, one row per result file.
 
 Each row is LABEL=FILE: a cosfly-closedloop --json file, a scripts/benchmark report.json
-(episode rows) or a bench/side_oracle.py --json file (per-family counts). Episode ids are
+(episode rows) or a bench/side_oracle.py --json file (episode rows). Episode ids are
 looked up in the shipped suites for their family.
 
     python scripts/family_table.py --out docs/results/unseen-val/families.md \\
@@ -22,8 +22,6 @@ from pathlib import Path
 def family_counts(path: Path, family_of: dict[str, str]) -> dict[str, dict]:
     """{family: {"episodes", "sr", "collisions", "occ_rate"}} from one result file."""
     doc = json.loads(path.read_text())
-    if "families" in doc:  # bench/side_oracle.py
-        return doc["families"]
     rows = doc.get("episodes") or doc.get("rows") or []
     out: dict[str, dict] = defaultdict(
         lambda: {"episodes": 0, "sr": 0, "collisions": 0, "occ_rate": 0.0}

@@ -38,6 +38,19 @@ VAL_MAPS = [200, 201, 202, 203]  # unseen families, maps and seeds disjoint from
 MIXED_MAPS = [300, 301, 302, 303, 304, 305, 306, 307]  # the training-only widened family
 RL_MAPS = list(range(11))  # the paper's 11 RL maps, all of the seen family here
 
+
+def unseen_recipe(
+    suite: str, maps: list[int], per_grade: int, first_seed: int, max_candidates: int
+) -> list[dict]:
+    """One part per unseen family, ``per_grade`` episodes of each grade, seeds biased toward
+    occlusion; each family's seeds start 1000 apart."""
+    return [
+        dict(suite=suite, family=fam, maps=maps, quota=(per_grade,) * 3,
+             first_seed=first_seed + 1000 * i, biased=True, max_candidates=max_candidates)
+        for i, fam in enumerate(UNSEEN_FAMILIES)
+    ]  # fmt: skip
+
+
 # The shipped suites. Quotas fill per grade in candidate-seed order; "natural" keeps every
 # graded candidate of the seed range (drops collisions and occ_rate > 70%); "biased" gives
 # odd seeds the most occluder-exposed of 6 routes (open unseen maps rarely make Hard
@@ -48,32 +61,10 @@ RECIPES: dict[str, list[dict]] = {
             suite="seen-test", family=SEEN_FAMILY, maps=SEEN_MAPS, quota=(34, 33, 33), first_seed=0
         )
     ],
-    "unseen-test": [
-        dict(
-            suite="unseen-test",
-            family=fam,
-            maps=UNSEEN_MAPS,
-            quota=(10, 10, 10),
-            first_seed=10000 + 1000 * i,
-            biased=True,
-            max_candidates=384,
-        )
-        for i, fam in enumerate(UNSEEN_FAMILIES)
-    ],
+    "unseen-test": unseen_recipe("unseen-test", UNSEEN_MAPS, 10, 10000, 384),
     # Development split for the unseen families: choices that generalisation needs (the
     # prior's geometry, teacher settings) are made here, so unseen-test stays untuned.
-    "unseen-val": [
-        dict(
-            suite="unseen-val",
-            family=fam,
-            maps=VAL_MAPS,
-            quota=(8, 8, 8),
-            first_seed=60000 + 1000 * i,
-            biased=True,
-            max_candidates=256,
-        )
-        for i, fam in enumerate(UNSEEN_FAMILIES)
-    ],
+    "unseen-val": unseen_recipe("unseen-val", VAL_MAPS, 8, 60000, 256),
     "train": [
         dict(suite="train", family=SEEN_FAMILY, maps=SEEN_MAPS, natural=200, first_seed=20000)
     ],
