@@ -1,7 +1,7 @@
 """Trail pursuit: the geometric action prior of CosFly-VLA, and a baseline (id ``pursuit``).
 
-It reads what every learned policy reads (the UAV poses and the previous frames' boxes and
-visibility; no pixels, never ``window.privileged``). Perception is the servo's
+It reads what every learned policy reads (the UAV poses, the previous frames' boxes and
+visibility, and the current frame; never ``window.privileged``). Perception is the servo's
 (policies/servo.py): each visible box is back-projected through the camera model to the
 target's position on the ground, and a constant-velocity track extrapolates it while the
 target is hidden.
@@ -21,6 +21,15 @@ line of sight passes over the parked cars, shelters and tree canopies that a lon
 one runs into; on 48 train-suite episodes this took the prior from 62% to 88% SR
 (docs/model-card.md, "What was tried"), chosen on the train suite only.
 
+On an **open street** the line over the trail looks down the row of kerb trees. Two cues
+of the current frame (scene_cues.py) find such streets: asphalt back-projected onto the
+ground says on which side of the walking line the road is, and sky above the horizon on
+the other side (the block side) says that nothing there rises above the UAV. Where both
+hold, the prior flies 7 m over the block side, 24 m from the target at 43 degrees (16.4 m
+up, above low houses and street trees), and returns over the trail when the block side's
+skyline rises again. Chosen on unseen-val, the development split (docs/model-card.md).
+A black frame (pixel-free runs) shows neither cue, so there the prior stays on the trail.
+
 ``PursuitPrior`` is stateful (the trail and the track persist across the decisions of an
 episode); ``chunk(window)`` answers an (8, 4) map-frame chunk and ``target_estimate()``
 the target's estimated position, which the model reads as features (processing.py).
@@ -35,6 +44,7 @@ import numpy as np
 from cosfly_sim.limits import ACTION_HORIZON, STEP_DT, UAV_LIMITS, wrap_angle
 
 from cosfly_policy.interface import Prediction, Window
+from cosfly_policy.policies import scene_cues
 from cosfly_policy.policies.servo import ServoConfig, ServoPolicy
 
 # Chosen on 48 evenly spaced train-suite episodes (downtown), never on a test suite: SR
@@ -56,6 +66,18 @@ class PursuitConfig:
     altitude_gain: float = 0.5
     follow_trail: bool = True  # fly along the trail to the goal instead of cutting corners
     view_elevation: float = PRIOR_VIEW_ELEVATION  # rad, line of sight below the horizon
+    # Open streets (scene_cues.py): where the current frame shows the road on one side of
+    # the walking line and a low skyline on the other (the block side), fly over the block
+    # side, higher and farther back, looking past the kerb trees instead of along them.
+    # Chosen on unseen-val (the development split), never on unseen-test.
+    open_streets: bool = True
+    open_sky_on: float = 0.5  # block-side sky above the horizon (smoothed) that switches it on
+    open_sky_off: float = 0.3  # ... and off again
+    open_offset_m: float = 7.0  # beside the walking line, over the block side
+    open_standoff_m: float = 24.0
+    open_view_elevation: float = 0.75  # rad: 16.4 m up, above low houses and street trees
+    open_road_side: float = 0.5  # how settled (smoothed, of 1) the road side must be to enter
+    road_side_min_pixels: int = 20  # sampled asphalt pixels a road-side reading needs
 
 
 class PursuitPrior:
@@ -73,6 +95,10 @@ class PursuitPrior:
         self._servo.reset()
         self.trail: list[np.ndarray] = []  # oldest first, (2,) map xy
         self._last_stamp = -math.inf
+        self._heading: np.ndarray | None = None  # the target's last walking direction (2,)
+        self._road_side = 0.0  # smoothed: +1 the road is left of the walking line, -1 right
+        self._block_sky = 0.0  # smoothed sky fraction over the block side
+        self.open_street = False
 
     # -- perception ---------------------------------------------------------------------
     def update(self, window: Window) -> None:
@@ -89,6 +115,37 @@ class PursuitPrior:
         for _, xyz in self._servo.observe(window):
             self._add(np.asarray(xyz[:2], np.float64))
         self._add(track.xy.copy())
+        if self.config.open_streets:
+            self._read_scene(window)
+
+    def _read_scene(self, window: Window) -> None:
+        """Fold the current frame's road side and block-side skyline into the open-street
+        state (scene_cues.py); frames without sky or asphalt leave it as it was."""
+        c = self.config
+        xy, vel, _ = self.target_estimate(window.stamp)
+        if float(np.hypot(*vel)) >= 0.2:
+            self._heading = vel / float(np.hypot(*vel))
+        if self._heading is None:
+            return
+        image, pose = window.frames[-1], np.asarray(window.poses[-1], np.float64)
+        score, count = scene_cues.road_side(image, pose, xy, self._heading)
+        if count >= c.road_side_min_pixels:
+            self._road_side = 0.6 * self._road_side + 0.4 * score
+        block = self.block_side
+        half = block * scene_cues.image_side(pose, self._heading)
+        left, right = scene_cues.skyline_openness(image)
+        sky = left if half > 0 else right if half < 0 else 0.0
+        self._block_sky = 0.5 * self._block_sky + 0.5 * sky
+        if self.open_street:
+            self.open_street = block != 0.0 and self._block_sky >= c.open_sky_off
+        else:  # entering needs a settled road side: a corner turns it over for a while
+            settled = abs(self._road_side) >= c.open_road_side
+            self.open_street = settled and self._block_sky >= c.open_sky_on
+
+    @property
+    def block_side(self) -> float:
+        """+1 the block is left of the walking line, -1 right, 0 not known yet."""
+        return -float(np.sign(self._road_side)) if abs(self._road_side) > 0.2 else 0.0
 
     def _add(self, xy: np.ndarray) -> None:
         c = self.config
@@ -191,8 +248,11 @@ class PursuitPrior:
         xy, vel, hidden = est
         uav = np.asarray(window.poses[-1], np.float64).copy()
         track = self._servo.track
-        z_goal = track.z + c.standoff_m * math.sin(c.view_elevation)
-        horiz = math.sqrt(max(c.standoff_m**2 - (z_goal - track.z) ** 2, 1.0))
+        standoff, elevation = c.standoff_m, c.view_elevation
+        if self.open_street:
+            standoff, elevation = c.open_standoff_m, c.open_view_elevation
+        z_goal = track.z + standoff * math.sin(elevation)
+        horiz = math.sqrt(max(standoff**2 - (z_goal - track.z) ** 2, 1.0))
         lost = hidden > STEP_DT  # no visible frame in this window
         last_seen = track.xy
         lim = UAV_LIMITS
@@ -224,10 +284,14 @@ class PursuitPrior:
         return out
 
     def flight_offset(self, window: Window, target_xy: np.ndarray, target_vel: np.ndarray):
-        """(2,) map-frame translation of the flight line from the trail: none here. The
-        extension point for placing the UAV beside the trail (bench/side_oracle.py places
-        it on the road or the block side with the map, to measure what a side is worth)."""
-        return np.zeros(2)
+        """(2,) map-frame translation of the flight line from the trail: over the block
+        side on an open street, else none. The extension point for placing the UAV beside
+        the trail (bench/side_oracle.py places it with the map, to measure what a side is
+        worth)."""
+        if not self.open_street or self._heading is None:
+            return np.zeros(2)
+        left = np.array([-self._heading[1], self._heading[0]])
+        return self.block_side * self.config.open_offset_m * left
 
 
 class PursuitPolicy:
