@@ -1,6 +1,7 @@
 """What flying beside the walking line is worth, per map family: a diagnostic, not a policy.
 
   python bench/side_oracle.py --suite unseen-val --episodes 72 --side block --offset 3 [--json F]
+  python bench/side_oracle.py --family suburb,smalltown --offset 7 --standoff 24 --elevation 0.75
 
 The trail-pursuit prior (policies/pursuit.py) flies over the target's own trail. This script
 translates its flight line ``--offset`` metres sideways, to the side that the *map* says is
@@ -30,10 +31,13 @@ def main() -> int:
     parser.add_argument("--episodes", type=int, default=72)
     parser.add_argument("--side", choices=["road", "block"], default="block")
     parser.add_argument("--offset", type=float, default=3.0, help="metres beside the trail")
+    parser.add_argument("--standoff", type=float, default=None, help="the prior's stand-off (m)")
+    parser.add_argument("--elevation", type=float, default=None, help="its view elevation (rad)")
+    parser.add_argument("--family", default="", help="only these map families (comma list)")
     parser.add_argument("--json", default="", help="also write the result here")
     args = parser.parse_args()
 
-    from cosfly_policy.policies.pursuit import PursuitPolicy, PursuitPrior
+    from cosfly_policy.policies.pursuit import PursuitConfig, PursuitPolicy, PursuitPrior
     from cosfly_policy.runner import ClosedLoopRunner, evenly_spaced
     from cosfly_sim.suites import load_suite
 
@@ -63,9 +67,16 @@ def main() -> int:
             return self.side * args.offset * left
 
     policy = PursuitPolicy()
-    policy.prior = SideOraclePrior()
+    geometry = PursuitConfig()
+    if args.standoff is not None:
+        geometry.standoff_m = args.standoff
+    if args.elevation is not None:
+        geometry.view_elevation = args.elevation
+    policy.prior = SideOraclePrior(geometry)
     runs = []
     specs = evenly_spaced(list(load_suite(args.suite).episodes), args.episodes)
+    if args.family:
+        specs = [s for s in specs if s.map_family in args.family.split(",")]
     try:
         for i, spec in enumerate(specs):
             run = runner.fly(policy, spec)
@@ -78,6 +89,7 @@ def main() -> int:
     print(f"SR {sr}/{len(runs)}  collisions {coll}")
     if args.json:
         report = {"suite": args.suite, "side": args.side, "offset_m": args.offset,
+                  "standoff_m": geometry.standoff_m, "view_elevation": geometry.view_elevation,
                   "episodes": runs}  # fmt: skip
         with open(args.json, "w") as fh:
             json.dump(report, fh, indent=1, default=float)

@@ -16,7 +16,7 @@ height. Both cues are cheap and geometric:
   model onto the ground plane; their lateral coordinate relative to the target's walking
   line says on which side the road is (the block is on the other).
 
-Pure numpy on a strided grid of pixels (160 x 90 for the 640 x 360 camera): about 1 ms.
+Pure numpy on a strided grid of pixels (160 x 90 for the 640 x 360 camera): about 3 ms.
 A black frame (pixel-free runs) has neither sky nor asphalt, so both cues stay silent.
 The thresholds are the simulator's colours (camera.py's sky, layout.py's ROAD); on real
 imagery a segmentation network would answer the same two questions.
