@@ -133,8 +133,10 @@ class PursuitPrior:
             self._road_side = 0.6 * self._road_side + 0.4 * score
         block = self.block_side
         half = block * scene_cues.image_side(pose, self._heading)
-        left, right = scene_cues.skyline_openness(image)
-        sky = left if half > 0 else right if half < 0 else 0.0
+        sky = 0.0  # no block side in view (or not known): nothing to read
+        if half != 0.0:
+            left, right = scene_cues.skyline_openness(image)
+            sky = left if half > 0 else right
         self._block_sky = 0.5 * self._block_sky + 0.5 * sky
         if self.open_street:
             self.open_street = block != 0.0 and self._block_sky >= c.open_sky_off
@@ -288,7 +290,7 @@ class PursuitPrior:
         side on an open street, else none. The extension point for placing the UAV beside
         the trail (bench/side_oracle.py places it with the map, to measure what a side is
         worth)."""
-        if not self.open_street or self._heading is None:
+        if not self.open_street:  # open only once a heading and a block side were read
             return np.zeros(2)
         left = np.array([-self._heading[1], self._heading[0]])
         return self.block_side * self.config.open_offset_m * left

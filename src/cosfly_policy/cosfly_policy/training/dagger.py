@@ -441,6 +441,18 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
     return ckpt
 
 
+def checkpoint_io(head: str):
+    """(load, save) for a checkpoint of this head: CosFly-VLA's or the token head's."""
+    if head == "tokens":
+        from cosfly_policy.policies.openvla_style import (
+            load_openvla_checkpoint,
+            save_openvla_checkpoint,
+        )
+
+        return load_openvla_checkpoint, save_openvla_checkpoint
+    return load_checkpoint, save_checkpoint
+
+
 def retrain(cfg: DaggerConfig, cache_dir: Path | list[Path], out: Path) -> Path:
     """An ablation on other runs' decisions: the same init and step budget
     (rounds x steps_per_round), this config's parameterisation, no new flights."""
@@ -452,26 +464,21 @@ def retrain(cfg: DaggerConfig, cache_dir: Path | list[Path], out: Path) -> Path:
         raise ValueError(f"head: expected 'flow' or 'tokens', got {cfg.head!r}")
     if cfg.head == "tokens" and cfg.label_scale != 1.0:
         raise ValueError("head tokens: the bins cover the unscaled range; use label_scale 1")
+    caches = cache_dir if isinstance(cache_dir, list) else [cache_dir]
     model = init_model(cfg.init_from, cfg)
-    cache = SampleCache(cache_dir, model_config=model.config)
-    if cfg.head == "tokens":
-        model = token_head_over(model)
+    cache = SampleCache(caches, model_config=model.config)
     if not len(cache):
         raise ValueError(f"no cached decisions (round-*/shard-*) under {cache_dir}")
+    if cfg.head == "tokens":
+        model = token_head_over(model)
     budget = DaggerConfig(**{**asdict(cfg), "steps_per_round": cfg.rounds * cfg.steps_per_round})
     log.info("retrain: %d steps on %d cached decisions of %s", budget.steps_per_round,
              len(cache), cache_dir)  # fmt: skip
     stats = train_round(model, cache, budget, 0)
-    meta = round_metadata("dagger-retrain", cfg, stats)
-    if cfg.head == "tokens":
-        from cosfly_policy.policies.openvla_style import save_openvla_checkpoint
-
-        save_openvla_checkpoint(model, ckpt, meta)
-    else:
-        save_checkpoint(model, ckpt, meta)
-    caches = [str(c) for c in (cache_dir if isinstance(cache_dir, list) else [cache_dir])]
-    (out / "retrain.json").write_text(json.dumps({"cache": caches, **asdict(cfg),
-                                                  **stats}, indent=1))  # fmt: skip
+    _, save = checkpoint_io(cfg.head)
+    save(model, ckpt, round_metadata("dagger-retrain", cfg, stats))
+    (out / "retrain.json").write_text(json.dumps({"cache": [str(c) for c in caches],
+                                                  **asdict(cfg), **stats}, indent=1))  # fmt: skip
     return ckpt
 
 
@@ -517,17 +524,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if export:
         served = {} if serve_scale is None else {"residual_scale": serve_scale}
-        if args["head"] == "tokens":
-            from cosfly_policy.policies.openvla_style import (
-                load_openvla_checkpoint,
-                save_openvla_checkpoint,
-            )
-
-            model = load_openvla_checkpoint(ckpt)
-            save_openvla_checkpoint(model, export, {**model.metadata, **served})
-        else:
-            model = load_checkpoint(ckpt)
-            save_checkpoint(model, export, {**model.metadata, **served})
+        load, save = checkpoint_io(args["head"])
+        model = load(ckpt)
+        save(model, export, {**model.metadata, **served})
         log.info("exported %s -> %s", ckpt, export)
     print(f"final checkpoint: {ckpt}")
     return 0
