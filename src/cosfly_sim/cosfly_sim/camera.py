@@ -63,6 +63,17 @@ def camera_axes(yaw: float, pitch: float) -> tuple[np.ndarray, np.ndarray, np.nd
     return forward, right, up
 
 
+def pixel_rays(
+    pose: np.ndarray, u: np.ndarray, v: np.ndarray, intrinsics: CameraIntrinsics
+) -> np.ndarray:
+    """(N, 3) map-frame directions (not normalised) through pixels (u, v) of the camera at
+    ``pose``: the inverse of ``Camera.project`` up to depth."""
+    forward, right, up = camera_axes(float(pose[3]), intrinsics.pitch)
+    a = (np.asarray(u, np.float64) - intrinsics.cx) / intrinsics.fx
+    b = (intrinsics.cy - np.asarray(v, np.float64)) / intrinsics.fy
+    return forward[None] + a[:, None] * right[None] + b[:, None] * up[None]
+
+
 class Camera:
     def __init__(self, client: int, intrinsics: CameraIntrinsics = DEFAULT_CAMERA):
         self.client = client

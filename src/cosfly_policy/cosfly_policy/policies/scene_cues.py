@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from cosfly_sim.camera import DEFAULT_CAMERA, CameraIntrinsics, camera_axes
+from cosfly_sim.camera import DEFAULT_CAMERA, CameraIntrinsics, pixel_rays
 
 STRIDE = 4  # pixels between samples in both directions
 
@@ -74,16 +74,10 @@ def ground_points(
 ) -> np.ndarray:
     """(N, 2) map xy where the sampled pixels in ``mask`` meet the ground plane z = 0."""
     rows, cols = np.nonzero(mask)
-    v = rows * STRIDE + STRIDE // 2
-    u = cols * STRIDE + STRIDE // 2
-    x, y, z, yaw = (float(c) for c in pose[:4])
-    forward, right, up = camera_axes(yaw, camera.pitch)
-    a = (u - camera.cx) / camera.fx
-    b = (camera.cy - v) / camera.fy
-    ray = forward[None] + a[:, None] * right[None] + b[:, None] * up[None]
+    ray = pixel_rays(pose, cols * STRIDE + STRIDE // 2, rows * STRIDE + STRIDE // 2, camera)
     down = ray[:, 2] < -1e-3
-    t = -z / ray[down, 2]
-    return np.array([x, y])[None] + t[:, None] * ray[down, :2]
+    t = -float(pose[2]) / ray[down, 2]
+    return np.asarray(pose[:2], np.float64)[None] + t[:, None] * ray[down, :2]
 
 
 def road_side(
