@@ -144,3 +144,42 @@ def test_cues_on_rendered_frames_agree_with_the_map(suite, family, is_open):
     left, right = scene_cues.skyline_openness(frame.image)
     sky = left if block_half > 0 else right
     assert (sky > 0.5) if is_open else (sky < 0.3), sky
+
+
+def test_the_scene_teacher_labels_what_the_open_street_prior_flies_on_the_same_frames():
+    """DAgger's "scene" teacher: the student flies without open streets, every label is
+    the default prior's chunk on the student's own windows, and on a suburb street (open
+    from the second decision) the labels leave the student's line."""
+    import dataclasses
+
+    from cosfly_policy.policies.pursuit import PursuitPolicy
+    from cosfly_policy.runner import ClosedLoopRunner
+    from cosfly_sim.suites import load_suite
+
+    full = load_suite("unseen-val").get("unseen-val-0024")
+    spec = dataclasses.replace(full, planned_frames=25, expert_path=full.expert_path[:25])
+    runner = ClosedLoopRunner(render=True)
+    try:
+        run = runner.fly(PursuitPolicy(PursuitConfig(open_streets=False)), spec, label=True,
+                         teacher="scene", keep=True)  # fmt: skip
+    finally:
+        runner.close()
+    assert len(run.decisions) >= 4
+    replay = PursuitPolicy()
+    moved = 0
+    for d in run.decisions:
+        np.testing.assert_array_equal(d.expert_chunk, replay.predict(d.window).chunk)
+        lateral = np.abs(d.expert_chunk[:, :2].sum(0) - d.prediction.chunk[:, :2].sum(0))
+        moved += int(lateral.max() > 1.0)
+    assert replay.prior.open_street and moved >= 2
+
+
+def test_prior_overrides_parse_or_name_the_bad_field():
+    from cosfly_policy.training.dagger import DaggerConfig
+
+    cfg = PursuitConfig().with_overrides(["open_streets=false", "standoff_m=16"])
+    assert cfg.open_streets is False and cfg.standoff_m == 16.0 and PursuitConfig().open_streets
+    assert DaggerConfig(prior_overrides="open_streets=no, gain=0.6").prior_config().gain == 0.6
+    for bad in ("standof_m=3", "open_streets=maybe", "gain=fast", "gain"):
+        with pytest.raises(ValueError, match=bad.split("=")[0]):
+            PursuitConfig().with_overrides([bad])

@@ -75,3 +75,32 @@ def test_tinyvl_spans_sit_between_their_tags_after_the_think_block():
     masked = out.input_ids[0][out.think_mask[0]]
     assert masked[-1] == close and query not in masked.tolist()
     assert not out.think_mask[1].any()
+
+
+def test_crop_frame_box_head_answers_the_crop_centre_at_zero_and_stays_in_the_image():
+    from cosfly_policy.models.cosfly_vla.heads import BoxHead
+
+    torch.manual_seed(0)
+    head = BoxHead(8, 16, frame="crop")
+    z = torch.randn(4, 3, 8)
+    # Crop windows (0-1 grid) with the known flag: centred, at the right edge, unknown.
+    crop_box = torch.tensor([[0.40, 0.30, 0.55, 0.57, 1.0], [0.85, 0.73, 1.0, 1.0, 1.0],
+                             [0.10, 0.10, 0.25, 0.37, 1.0], [0.42, 0.37, 0.58, 0.63, 0.0]])  # fmt: skip
+    torch.nn.init.zeros_(head.mlp[-1].weight)
+    torch.nn.init.zeros_(head.mlp[-1].bias)  # the head's zero: every raw output 0.5
+    box = head(z, crop_box)
+    centre = (box[:, :2] + box[:, 2:]) / 2
+    expected = (crop_box[:, :2] + crop_box[:, 2:4]) / 2
+    assert torch.allclose(centre[:3], expected[:3], atol=1e-6)
+    assert torch.allclose(centre[3], torch.tensor([0.5, 0.5]))  # no known box: image frame
+    image = BoxHead(8, 16)  # the v1-v6 frame ignores the crop
+    assert torch.equal(image(z), image(z, crop_box))
+    # Any output is a valid box inside the image, including far from the crop.
+    torch.nn.init.normal_(head.mlp[-1].weight, std=10.0)
+    box = head(torch.randn(4, 3, 8), crop_box)
+    assert bool((box >= 0).all() and (box <= 1).all())
+    assert bool((box[:, 2:] >= box[:, :2]).all())
+    with pytest.raises(ValueError, match="crop_box"):
+        head(z)
+    with pytest.raises(ValueError, match="box frame"):
+        BoxHead(8, 16, frame="map")

@@ -45,9 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "report the first waypoint's error against the expert's beside a "
                    "constant-velocity extrapolation of the pose history")  # fmt: skip
     p.add_argument("--teacher", default=None, choices=TEACHERS,
-                   help="privileged teacher that flies every step instead of the policy "
-                   "(correction: the policy's prior chunk corrected with the map's ray "
-                   "tests, the DAgger labeller's upper bound); default: the policy flies")  # fmt: skip
+                   help="a DAgger teacher that flies every step instead of the policy "
+                   "(expert; correction: the policy's prior chunk corrected with the map's "
+                   "ray tests, the labeller's upper bound; scene: the default pursuit prior "
+                   "reading the frame); default: the policy flies")  # fmt: skip
     p.add_argument("--json", default=None, help="write the per-episode rows and summary here")
     p.add_argument("--quiet", action="store_true", help="no per-episode lines")
     p.add_argument("--episode-ids", default="", help="comma-separated ids instead of --episodes")
@@ -155,19 +156,12 @@ def make(name: str, checkpoint: str | None, pursuit=(), residual_scale=None):
     from cosfly_policy.policies import make_policy
 
     if name == "pursuit" and pursuit:
-        import dataclasses
-
         from cosfly_policy.policies.pursuit import PursuitConfig
 
-        cfg = PursuitConfig()
-        for item in pursuit:
-            key, _, value = item.partition("=")
-            if key not in {f.name for f in dataclasses.fields(cfg)}:
-                raise SystemExit(f"--pursuit: no field {key!r} in PursuitConfig")
-            kind = type(getattr(cfg, key))
-            setattr(
-                cfg, key, value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
-            )
+        try:
+            cfg = PursuitConfig().with_overrides(pursuit)
+        except ValueError as err:
+            raise SystemExit(f"--pursuit: {err}") from None
         return make_policy(name, pursuit_config=cfg)
     if name == "cosfly-vla" and residual_scale is not None:
         return make_policy(name, checkpoint=checkpoint, residual_scale=residual_scale)

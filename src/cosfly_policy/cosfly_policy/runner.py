@@ -29,9 +29,11 @@ from cosfly_policy.interface import Policy, Prediction, Window
 from cosfly_policy.tracker_core import predicted_history
 
 HISTORY_MODES = ("truth", "predicted")
-# Who labels (and, with expert_prob, flies) a visited step: the full privileged expert, or
-# the privileged causal correction of the policy's action prior (cosfly_sim.correction).
-TEACHERS = ("expert", "correction")
+# Who labels (and, with expert_prob, flies) a visited step: the full privileged expert,
+# the privileged causal correction of the policy's action prior (cosfly_sim.correction), or
+# "scene", the shipped trail-pursuit prior reading the frame (open streets, scene_cues.py;
+# not privileged), to distil those cues into a student whose own prior leaves them out.
+TEACHERS = ("expert", "correction", "scene")
 BLACK_FRAMES = np.zeros((HISTORY_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH, 3), np.uint8)
 
 
@@ -192,14 +194,20 @@ class ClosedLoopRunner:
         """Fly one episode. label: compute the teacher's chunk at every visited step;
         expert_prob: chance that the teacher, not the policy, flies a step (DAgger's beta;
         needs rng); keep: return the decisions (windows included) for aggregation.
-        teacher: "expert" (``env.expert_chunk``) or "correction" (``env.corrected_chunk``
+        teacher: "expert" (``env.expert_chunk``), "correction" (``env.corrected_chunk``
         of the policy's prior chunk: ``prediction.extra["prior"]`` where the policy has
-        one, else its own chunk; a failed decision's prior is a hold)."""
+        one, else its own chunk; a failed decision's prior is a hold) or "scene" (the
+        default ``PursuitPolicy``'s chunk on the same window)."""
         if teacher not in TEACHERS:
             raise ValueError(f"teacher must be one of {TEACHERS}, got {teacher!r}")
         env = self.env
         window = self.start(spec)
         policy.reset()
+        scene = None
+        if teacher == "scene":
+            from cosfly_policy.policies.pursuit import PursuitPolicy
+
+            scene = PursuitPolicy()
         decisions: list[Decision] = []
         while not env.done:
             try:
@@ -210,7 +218,12 @@ class ClosedLoopRunner:
                 pred = None
             expert = None
             if label or expert_prob > 0.0:
-                expert = env.expert_chunk() if teacher == "expert" else self._corrected(pred)
+                if teacher == "expert":
+                    expert = env.expert_chunk()
+                elif scene is not None:
+                    expert = np.asarray(scene.predict(window).chunk, np.float64)
+                else:
+                    expert = self._corrected(pred)
             by_expert = bool(expert_prob > 0.0 and rng is not None and rng.random() < expert_prob)
             truth = self.frames[-1].truth
             if by_expert:

@@ -166,7 +166,7 @@ class OpenVLAStyle(nn.Module):
         self.decoder = ActionTokenDecoder(
             dc, vla.queries.num_act, self.horizon * self.action_dim, config.decoder
         )
-        self.box_head = BoxHead(dc, vla.heads.hidden_size)
+        self.box_head = BoxHead(dc, vla.heads.hidden_size, vla.heads.box_frame)
         self.vis_head = VisibilityHead(dc, vla.heads.hidden_size)
         self.tokenizer = ActionTokenizer(config.decoder.num_bins, vla.scales.as_tuple())
         self.normaliser = self.tokenizer.normaliser
@@ -200,7 +200,7 @@ class OpenVLAStyle(nn.Module):
         logits = self.decoder.teacher_forced_logits(z["act"], tokens)
         act = F.cross_entropy(logits.transpose(1, 2), tokens, reduction="none").mean(1)
         box = box_loss(
-            self.box_head(z["box"]),
+            self.box_head(z["box"], inputs.crop_box.to(dev)),
             targets.box.to(dev),
             l1_weight=self.config.vla.loss.box_l1,
             giou_weight=self.config.vla.loss.giou,
@@ -219,7 +219,7 @@ class OpenVLAStyle(nn.Module):
         tokens = self.decoder.greedy(z["act"])
         chunk = self.tokenizer.from_bins(tokens).view(-1, self.horizon, self.action_dim)
         return ModelOutput(
-            box=self.box_head(z["box"]),
+            box=self.box_head(z["box"], inputs.crop_box.to(self.device)),
             visibility=torch.sigmoid(self.vis_head(z["vis"])),
             chunk=chunk,
         )

@@ -37,6 +37,7 @@ the target's estimated position, which the model reads as features (processing.p
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -78,6 +79,27 @@ class PursuitConfig:
     open_view_elevation: float = 0.75  # rad: 16.4 m up, above low houses and street trees
     open_road_side: float = 0.5  # how settled (smoothed, of 1) the road side must be to enter
     road_side_min_pixels: int = 20  # sampled asphalt pixels a road-side reading needs
+
+    def with_overrides(self, items) -> PursuitConfig:
+        """A copy with ``FIELD=VALUE`` strings applied (command lines, run configs);
+        ValueError names a field that does not exist or a value that does not parse."""
+        changes = {}
+        fields = {f.name: f for f in dataclasses.fields(self)}
+        for item in items:
+            key, sep, value = item.strip().partition("=")
+            if key not in fields or not sep:
+                raise ValueError(f"{item!r}: expected FIELD=VALUE with a PursuitConfig field")
+            kind = type(getattr(self, key))
+            if kind is bool:
+                if value.lower() not in ("1", "true", "yes", "0", "false", "no"):
+                    raise ValueError(f"{item!r}: {key} takes true or false")
+                changes[key] = value.lower() in ("1", "true", "yes")
+            else:
+                try:
+                    changes[key] = kind(value)
+                except ValueError:
+                    raise ValueError(f"{item!r}: {key} takes a {kind.__name__}") from None
+        return dataclasses.replace(self, **changes)
 
 
 class PursuitPrior:

@@ -95,7 +95,8 @@ class VLAActor:
         self._pose = np.asarray(window.poses[-1], np.float64)
         inputs = process_window(window, cfg.processing, cfg.scales, self._prior)
         z, _ = self.model.encode(self.model.backbone_inputs(inputs))
-        box = self.model.box_head(z["box"])[0].cpu().numpy() * BOX_GRID
+        crop_box = inputs.crop_box.to(self.model.device)
+        box = self.model.box_head(z["box"], crop_box)[0].cpu().numpy() * BOX_GRID
         return Observed(cond=z["act"][0].detach().float().cpu(), box=box.astype(np.float32))
 
     def mean(self, cond: torch.Tensor) -> torch.Tensor:

@@ -75,9 +75,15 @@ class DaggerConfig:
     target_features: bool = True
     prior: str = "pursuit"
     # Who labels the visited steps (runner.TEACHERS): "expert", the full privileged expert
-    # (its own 28 m strategy), or "correction", the prior's chunk shifted to where the map's
-    # ray tests keep the line of sight (cosfly_sim/correction.py; causal).
+    # (its own 28 m strategy), "correction", the prior's chunk shifted to where the map's
+    # ray tests keep the line of sight (cosfly_sim/correction.py; causal), or "scene", the
+    # default pursuit prior reading the frame (not privileged).
     teacher: str = "expert"
+    # The student's own prior: PursuitConfig fields as comma-separated FIELD=VALUE over the
+    # defaults, flown in the rounds and written into the checkpoints' metadata. With
+    # teacher "scene" and "open_streets=false" the flow expert learns the open-street
+    # placement from the frames instead of the hand-written cues.
+    prior_overrides: str = ""
     # The residual is small against the flow's unit noise (label std 0.1-0.4 in the 5 m /
     # 5 m / 2 m action scales), and the box loss dominates the shared, clipped gradient: an
     # overfit test on 70 decisions fit dz with R^2 0.16 as trained, 0.99 with labels x4 and
@@ -90,12 +96,28 @@ class DaggerConfig:
     # openvla_style.py) on this init's backbone, connectors and box / visibility heads, so
     # that a retrain on the same decisions compares the heads alone (retrain only).
     head: str = "flow"
+    # "crop": the box head answers relative to the crop around the last known box
+    # (models/cosfly_vla/heads.py); the shapes do not change, so any checkpoint can start.
+    box_frame: str = "image"
+    # The history the rounds' windows carry (runner.HISTORY_MODES): "truth", the paper's
+    # protocol, or "predicted", the policy's own last box and visibility, so that the heads
+    # train on the drift their own errors cause (the labels are the true box either way).
+    history: str = "truth"
+
+    def prior_config(self):
+        """The student's PursuitConfig (ValueError on a malformed override)."""
+        from cosfly_policy.policies.pursuit import PursuitConfig
+
+        return PursuitConfig().with_overrides(
+            item for item in self.prior_overrides.split(",") if item.strip()
+        )
 
     def model_config(self, base: CosFlyVLAConfig) -> CosFlyVLAConfig:
         cfg = CosFlyVLAConfig.from_dict(base.to_dict())
         cfg.processing.egocentric = self.egocentric
         cfg.processing.target_features = self.target_features
         cfg.processing.prior = self.prior
+        cfg.heads.box_frame = self.box_frame
         return cfg
 
 
@@ -248,6 +270,7 @@ def init_model(source: str, cfg: DaggerConfig) -> CosFlyVLA:
     old = load_checkpoint(source or v1_checkpoint())
     new_cfg = cfg.model_config(old.config)
     model = old if old.config.processing == new_cfg.processing else _carry_over(old, new_cfg)
+    model.config.heads.box_frame = model.box_head.frame = new_cfg.heads.box_frame
     if new_cfg.processing.prior != "none":
         torch.nn.init.zeros_(model.action_expert.out.weight)
         torch.nn.init.zeros_(model.action_expert.out.bias)
@@ -287,26 +310,27 @@ def _carry_over(old: CosFlyVLA, new_cfg: CosFlyVLAConfig) -> CosFlyVLA:
 def round_metadata(stage: str, cfg: DaggerConfig, stats: dict) -> dict:
     """A trained checkpoint's metadata: how it is served (the flow mean) and the prior
     geometry and teacher it was flown and labelled with."""
-    from cosfly_policy.policies.pursuit import PursuitConfig
-
-    return {"stage": stage, "flow_source": "mean", "prior_config": asdict(PursuitConfig()),
+    return {"stage": stage, "flow_source": "mean", "prior_config": asdict(cfg.prior_config()),
             "teacher": cfg.teacher, "label_scale": cfg.label_scale, "head": cfg.head,
             "action_loss_only": cfg.action_loss_only, **stats}  # fmt: skip
 
 
 def collect_episode(args: tuple) -> tuple[str, int, int]:
     """Worker: fly one episode, write its shard. -> (episode_id, samples, holds)."""
-    ckpt, spec_dict, beta, seed, shard, teacher = args
+    ckpt, spec_dict, beta, seed, shard, teacher, prior_config, history = args
     torch.set_num_threads(1)
     from cosfly_sim.episode import EpisodeSpec
 
     from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
+    from cosfly_policy.policies.pursuit import PursuitConfig
     from cosfly_policy.runner import ClosedLoopRunner
 
     spec = EpisodeSpec.from_dict(spec_dict)
-    # The round flies what it trains: the whole residual, whatever a checkpoint serves with.
-    policy = CosFlyVLAPolicy(checkpoint=ckpt, flow_source="mean", seed=seed, residual_scale=1.0)
-    runner = ClosedLoopRunner(render=True)
+    # The round flies what it trains: the whole residual, whatever a checkpoint serves with,
+    # over the run's own prior (prior_overrides), whatever the init checkpoint recorded.
+    policy = CosFlyVLAPolicy(checkpoint=ckpt, flow_source="mean", seed=seed, residual_scale=1.0,
+                             prior_config=PursuitConfig(**prior_config))  # fmt: skip
+    runner = ClosedLoopRunner(render=True, history=history)
     try:
         run = runner.fly(policy, spec, label=True, expert_prob=beta, teacher=teacher,
                          rng=np.random.default_rng(seed), keep=True)  # fmt: skip
@@ -391,21 +415,29 @@ def _train_steps(model: CosFlyVLA, cache: SampleCache, cfg: DaggerConfig, r: int
 def run(cfg: DaggerConfig, out: Path) -> Path:
     from cosfly_sim.suites import load_suite
 
-    from cosfly_policy.runner import evenly_spaced
+    from cosfly_policy.runner import HISTORY_MODES, evenly_spaced
 
+    if cfg.history not in HISTORY_MODES:
+        raise ValueError(f"history must be one of {HISTORY_MODES}, got {cfg.history!r}")
     if cfg.head != "flow":
         raise ValueError(f"head {cfg.head}: a retrain on cached decisions only (--cache-from)")
     out.mkdir(parents=True, exist_ok=True)
     stored = out / "dagger_config.json"
-    if stored.exists() and json.loads(stored.read_text()) != asdict(cfg):
+    # Fields added since a run started take their defaults, which keep the old behaviour.
+    started = (
+        {**asdict(DaggerConfig()), **json.loads(stored.read_text())} if stored.exists() else None
+    )
+    if started is not None and started != asdict(cfg):
         raise ValueError(f"{stored}: a resume with a different config (delete {out} or match it)")
+    prior_config = asdict(cfg.prior_config())
     stored.write_text(json.dumps(asdict(cfg), indent=1))
-    specs = load_suite(cfg.suite).episodes
+    specs = [spec for name in cfg.suite.split(",") for spec in load_suite(name).episodes]
     rng = np.random.default_rng(cfg.seed)
     order = rng.permutation(len(specs))
     ckpt = out / "round-init"
     if not (ckpt / "config.json").exists():
-        save_checkpoint(init_model(cfg.init_from, cfg), ckpt, {"stage": "dagger-init"})
+        save_checkpoint(init_model(cfg.init_from, cfg), ckpt,
+                        {"stage": "dagger-init", "prior_config": prior_config})  # fmt: skip
     for r in range(cfg.rounds):
         rdir = out / f"round-{r}"
         done = rdir / "done.json"
@@ -421,7 +453,7 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
             shard = rdir / f"shard-{e:03d}-{spec.episode_id}"
             if not shard.exists():
                 jobs.append((str(ckpt), spec.to_dict(), beta, cfg.seed * 7919 + r * 101 + e,
-                             str(shard), cfg.teacher))  # fmt: skip
+                             str(shard), cfg.teacher, prior_config, cfg.history))  # fmt: skip
         t0 = time.monotonic()
         log.info("round %d: %d episodes to fly (beta %.2f) with %s", r, len(jobs), beta, ckpt)
         with mp.get_context("spawn").Pool(cfg.workers) as pool:
@@ -482,10 +514,38 @@ def retrain(cfg: DaggerConfig, cache_dir: Path | list[Path], out: Path) -> Path:
     return ckpt
 
 
+OPTION_HELP = {
+    "init_from": "checkpoint to start from (default: checkpoints/sft-v1)",
+    "suite": "suite(s) the rounds fly, comma-separated",
+    "rounds": "aggregation rounds (with --cache-from: rounds x steps is the step budget)",
+    "episodes_per_round": "episodes flown per round",
+    "beta0": "chance that the teacher flies a step in round 0",
+    "beta_decay": "beta's factor per round",
+    "steps_per_round": "training steps after each round",
+    "batch_size": "samples per training step",
+    "lr": "peak learning rate (cosine decay within a round)",
+    "weight_decay": "AdamW weight decay",
+    "workers": "episodes flown at once (processes)",
+    "seed": "seeds the episode order, the mixing draws and training",
+    "egocentric": "state rows and chunk in the UAV's heading frame (true / false)",
+    "target_features": "the back-projected target as state features (true / false)",
+    "prior": "action prior the residual is predicted over: pursuit or none",
+    "teacher": "who labels the visited steps: expert, correction or scene",
+    "prior_overrides": "the student prior's PursuitConfig fields, e.g. open_streets=false",
+    "label_scale": "multiply the model-space action labels (flow head)",
+    "action_loss_only": "train without the box and visibility losses (true / false)",
+    "head": "flow (CosFly-VLA) or tokens (the OpenVLA-style head; with --cache-from)",
+    "box_frame": "image, or crop: the box relative to the crop around the last known box",
+    "history": "history the rounds' windows carry: truth, or predicted (the policy's own boxes)",
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="cosfly-train dagger",
-        description="Closed-loop data aggregation with the privileged expert (resumable).",
+        description="Closed-loop data aggregation with a privileged teacher (resumable): "
+        "fly the policy, label every visited decision with the teacher's chunk, cache the "
+        "model's inputs, fine-tune; or, with --cache-from, retrain on cached decisions.",
     )
     p.add_argument("--out", required=True, help="run folder (cache shards, checkpoints)")
     p.add_argument("--export", default=None, help="copy the final checkpoint here")
@@ -498,11 +558,13 @@ def build_parser() -> argparse.ArgumentParser:
     defaults = DaggerConfig()
     for name, value in asdict(defaults).items():
         kind = type(value)
+        flag, text = f"--{name.replace('_', '-')}", OPTION_HELP[name]
+        text += " (default: %(default)s)" if value != "" else ""
         if kind is bool:
-            p.add_argument(f"--{name.replace('_', '-')}", type=lambda s: s.lower() in
-                           ("1", "true", "yes"), default=value)  # fmt: skip
+            p.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes"),
+                           default=value, help=text)  # fmt: skip
         else:
-            p.add_argument(f"--{name.replace('_', '-')}", type=kind, default=value)
+            p.add_argument(flag, type=kind, default=value, help=text)
     return p
 
 

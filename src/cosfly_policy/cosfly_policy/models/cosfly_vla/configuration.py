@@ -109,6 +109,9 @@ class ActionExpertConfig:
 @dataclass
 class HeadConfig:
     hidden_size: int = 128
+    # Where the box head places the box centre: "image", anywhere in the frame (v1-v6), or
+    # "crop", relative to the full-resolution crop around the last known box (heads.py).
+    box_frame: str = "image"
 
 
 @dataclass

@@ -67,7 +67,7 @@ class CosFlyVLA(nn.Module):
             {k: Connector(d, config.connector) for k in META_QUERY_KINDS}
         )
         self.action_expert = ActionExpert(dc, config.action_expert)
-        self.box_head = BoxHead(dc, config.heads.hidden_size)
+        self.box_head = BoxHead(dc, config.heads.hidden_size, config.heads.box_frame)
         self.vis_head = VisibilityHead(dc, config.heads.hidden_size)
         self.normaliser = ActionNormaliser(config.scales.as_tuple())
         self.metadata: dict = {}  # a loaded checkpoint's free-form metadata (checkpoint.py)
@@ -124,7 +124,8 @@ class CosFlyVLA(nn.Module):
             t=t,
         )
         lam = self.config.loss
-        box = box_loss(self.box_head(z["box"]), targets.box.to(dev), lam.box_l1, lam.giou)
+        box = self.box_head(z["box"], binputs.crop_box)
+        box = box_loss(box, targets.box.to(dev), lam.box_l1, lam.giou)
         vis = visibility_loss(self.vis_head(z["vis"]), targets.visible.to(dev))
         return SampleTerms(act, box, vis, out)
 
@@ -173,10 +174,11 @@ class CosFlyVLA(nn.Module):
         think_ids = None
         if think:
             think_ids = self.backbone.generate_think(self.backbone_inputs(inputs), max_think_tokens)
-        z, _ = self.encode(self.backbone_inputs(inputs, think_ids=think_ids))
+        binputs = self.backbone_inputs(inputs, think_ids=think_ids)
+        z, _ = self.encode(binputs)
         chunk = self.action_expert.sample(z["act"], steps, x0=x0, generator=generator)
         return ModelOutput(
-            box=self.box_head(z["box"]),
+            box=self.box_head(z["box"], binputs.crop_box),
             visibility=torch.sigmoid(self.vis_head(z["vis"])),
             chunk=chunk,
             think_ids=think_ids,
