@@ -3,7 +3,7 @@
 
 Reads DAgger sample caches (``cosfly-train dagger`` run folders: exactly the tensors the
 model consumes, with the newest frame's true box and visibility), answers evenly spaced
-decisions with the checkpoint (one backbone pass each, the flow mean), and reports the box
+decisions with the checkpoint (one backbone pass each, no flow steps), and reports the box
 IoU and centre error (pixels of the 640x360 frame) where the target is in the frame, and the
 visibility accuracy, and how much of the true centre's spread the predicted centre explains
 (R^2 per image axis). Under the predicted-history protocol these boxes are the history the
@@ -49,11 +49,12 @@ def main() -> int:
     with torch.inference_mode():
         for k in range(0, len(rows), args.batch_size):
             inputs, targets = cache.batch(rows[k : k + args.batch_size])
-            out = model.sample(inputs)
-            pred_boxes.append(out.box.numpy() * 1000.0)  # b / 1000 -> the 0-1000 grid
+            binputs = model.backbone_inputs(inputs)
+            box, visibility = model.answer_heads(model.encode(binputs)[0], binputs)
+            pred_boxes.append(box.numpy() * 1000.0)  # b / 1000 -> the 0-1000 grid
             true_boxes.append(targets.box.numpy() * 1000.0)
             valid.append(targets.box_valid.numpy() > 0.5)
-            pred_vis.append(out.visibility.numpy() >= 0.5)
+            pred_vis.append(visibility.numpy() >= 0.5)
             true_vis.append(targets.visible.numpy() > 0.5)
     pred, truth, valid = (
         np.concatenate(pred_boxes),

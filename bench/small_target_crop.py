@@ -172,8 +172,9 @@ def train_and_eval(train, test, use_crop: bool, steps: int, seed: int) -> dict[s
         opt.step()
     model.eval()
     with torch.no_grad():
-        z, _ = model.encode(model.backbone_inputs(test_inputs))
-        pred = model.box_head(z["box"]).numpy() * 1000.0
+        binputs = model.backbone_inputs(test_inputs)
+        z, _ = model.encode(binputs)
+        pred = model.answer_heads(z, binputs)[0].numpy() * 1000.0
     return box_metrics(pred, np.stack([b for _, b, _, _ in test]))
 
 

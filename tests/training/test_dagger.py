@@ -185,3 +185,24 @@ def test_a_round_flies_trains_and_resumes(short_suite, tmp_path):
         retrain(DaggerConfig(head="tokens", label_scale=4.0), out, tmp_path / "bad")
     with pytest.raises(ValueError, match="retrain on cached decisions only"):
         run(DaggerConfig(head="tokens"), tmp_path / "no-flights")
+
+
+def test_a_crop_frame_start_keeps_its_box_frame_through_a_checkpoint(tmp_path):
+    """--box-frame crop on a checkpoint trained in the image frame: same weights, the new
+    frame in the config, and a saved checkpoint rebuilds its head in that frame (a head
+    that forgot it would answer image coordinates from crop-relative weights)."""
+    from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint, save_checkpoint
+    from cosfly_policy.training.dagger import DaggerConfig, init_model, run
+
+    image = init_model("", DaggerConfig())
+    crop = init_model("", DaggerConfig(box_frame="crop"))
+    assert image.box_head.frame == "image" and crop.box_head.frame == "crop"
+    assert torch.equal(image.box_head.mlp[-1].weight, crop.box_head.mlp[-1].weight)
+    save_checkpoint(crop, tmp_path / "crop", {})
+    loaded = load_checkpoint(tmp_path / "crop")
+    assert loaded.config.heads.box_frame == "crop" and loaded.box_head.frame == "crop"
+    z = torch.randn(2, 3, loaded.config.connector.out_size)
+    crop_box = torch.tensor([[0.1, 0.1, 0.25, 0.37, 1.0], [0.7, 0.6, 0.85, 0.87, 1.0]])
+    assert not torch.allclose(loaded.box_head(z, crop_box), image.box_head(z, crop_box))
+    with pytest.raises(ValueError, match="history"):
+        run(DaggerConfig(history="oracle"), tmp_path / "bad")

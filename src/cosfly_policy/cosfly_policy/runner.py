@@ -220,7 +220,7 @@ class ClosedLoopRunner:
             if label or expert_prob > 0.0:
                 if teacher == "expert":
                     expert = env.expert_chunk()
-                elif scene is not None:
+                elif teacher == "scene":
                     expert = np.asarray(scene.predict(window).chunk, np.float64)
                 else:
                     expert = self._corrected(pred)

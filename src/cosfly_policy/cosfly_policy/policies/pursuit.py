@@ -84,7 +84,7 @@ class PursuitConfig:
         """A copy with ``FIELD=VALUE`` strings applied (command lines, run configs);
         ValueError names a field that does not exist or a value that does not parse."""
         changes = {}
-        fields = {f.name: f for f in dataclasses.fields(self)}
+        fields = {f.name for f in dataclasses.fields(self)}
         for item in items:
             key, sep, value = item.strip().partition("=")
             if key not in fields or not sep:

@@ -94,9 +94,9 @@ class VLAActor:
         self._prior = self.policy.prior_inputs(window)
         self._pose = np.asarray(window.poses[-1], np.float64)
         inputs = process_window(window, cfg.processing, cfg.scales, self._prior)
-        z, _ = self.model.encode(self.model.backbone_inputs(inputs))
-        crop_box = inputs.crop_box.to(self.model.device)
-        box = self.model.box_head(z["box"], crop_box)[0].cpu().numpy() * BOX_GRID
+        binputs = self.model.backbone_inputs(inputs)
+        z, _ = self.model.encode(binputs)
+        box = self.model.answer_heads(z, binputs)[0][0].cpu().numpy() * BOX_GRID
         return Observed(cond=z["act"][0].detach().float().cpu(), box=box.astype(np.float32))
 
     def mean(self, cond: torch.Tensor) -> torch.Tensor:

@@ -322,14 +322,13 @@ def collect_episode(args: tuple) -> tuple[str, int, int]:
     from cosfly_sim.episode import EpisodeSpec
 
     from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
-    from cosfly_policy.policies.pursuit import PursuitConfig
     from cosfly_policy.runner import ClosedLoopRunner
 
     spec = EpisodeSpec.from_dict(spec_dict)
     # The round flies what it trains: the whole residual, whatever a checkpoint serves with,
     # over the run's own prior (prior_overrides), whatever the init checkpoint recorded.
     policy = CosFlyVLAPolicy(checkpoint=ckpt, flow_source="mean", seed=seed, residual_scale=1.0,
-                             prior_config=PursuitConfig(**prior_config))  # fmt: skip
+                             prior_config=prior_config)  # fmt: skip
     runner = ClosedLoopRunner(render=True, history=history)
     try:
         run = runner.fly(policy, spec, label=True, expert_prob=beta, teacher=teacher,
@@ -429,7 +428,7 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
     )
     if started is not None and started != asdict(cfg):
         raise ValueError(f"{stored}: a resume with a different config (delete {out} or match it)")
-    prior_config = asdict(cfg.prior_config())
+    prior_config = cfg.prior_config()
     stored.write_text(json.dumps(asdict(cfg), indent=1))
     specs = [spec for name in cfg.suite.split(",") for spec in load_suite(name).episodes]
     rng = np.random.default_rng(cfg.seed)
@@ -437,7 +436,7 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
     ckpt = out / "round-init"
     if not (ckpt / "config.json").exists():
         save_checkpoint(init_model(cfg.init_from, cfg), ckpt,
-                        {"stage": "dagger-init", "prior_config": prior_config})  # fmt: skip
+                        {"stage": "dagger-init", "prior_config": asdict(prior_config)})  # fmt: skip
     for r in range(cfg.rounds):
         rdir = out / f"round-{r}"
         done = rdir / "done.json"

@@ -102,6 +102,14 @@ class CosFlyVLA(nn.Module):
         }
         return z, out
 
+    def answer_heads(
+        self, z: dict[str, torch.Tensor], binputs: BackboneInputs
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> box (B, 4) b/1000 and visibility probability (B,) from ``encode``'s connector
+        outputs; the crop window comes along for a crop-frame box head (heads.py)."""
+        box = self.box_head(z["box"], binputs.crop_box)
+        return box, torch.sigmoid(self.vis_head(z["vis"]))
+
     def sample_terms(
         self,
         inputs: ModelInputs,
@@ -177,9 +185,10 @@ class CosFlyVLA(nn.Module):
         binputs = self.backbone_inputs(inputs, think_ids=think_ids)
         z, _ = self.encode(binputs)
         chunk = self.action_expert.sample(z["act"], steps, x0=x0, generator=generator)
+        box, visibility = self.answer_heads(z, binputs)
         return ModelOutput(
-            box=self.box_head(z["box"], binputs.crop_box),
-            visibility=torch.sigmoid(self.vis_head(z["vis"])),
+            box=box,
+            visibility=visibility,
             chunk=chunk,
             think_ids=think_ids,
         )
