@@ -116,9 +116,18 @@ def test_closed_loop_with_untrained_cosfly_vla(launch, ros_node, short_suite, tm
 
 def test_closed_loop_with_the_privileged_expert_reproduces_its_path(launch, ros_node, short_suite):
     got = _fly(launch, ros_node, short_suite, {"policy": "expert", "history_source": "predicted"})
+    # Paired by stamp, not by arrival order: under load this node can match the pose
+    # publisher after the bridge's first frames went out (seen in CI: the first five missing).
+    planned = {
+        _stamp_ns(p): (p.pose.position.x, p.pose.position.y, p.pose.position.z)
+        for p in got["path"][-1].poses
+    }
+    assert len(got["pose"]) >= SHORT_FRAMES // 2
+    stamps = [_stamp_ns(p) for p in got["pose"]]
+    assert all(s in planned for s in stamps), stamps
     flown = np.array(
         [[p.pose.position.x, p.pose.position.y, p.pose.position.z] for p in got["pose"]]
     )
-    planned = got["path"][-1].poses
-    planned = np.array([[p.pose.position.x, p.pose.position.y, p.pose.position.z] for p in planned])
-    np.testing.assert_allclose(flown, planned[: len(flown)], atol=0.05)
+    np.testing.assert_allclose(flown, np.array([planned[s] for s in stamps]), atol=0.05)
+    # The expert really moved: a hold would match a hovering plan too.
+    assert np.linalg.norm(flown[-1, :2] - flown[0, :2]) > 0.5
