@@ -206,3 +206,25 @@ def test_a_crop_frame_start_keeps_its_box_frame_through_a_checkpoint(tmp_path):
     assert not torch.allclose(loaded.box_head(z, crop_box), image.box_head(z, crop_box))
     with pytest.raises(ValueError, match="history"):
         run(DaggerConfig(history="oracle"), tmp_path / "bad")
+
+
+def test_a_round_on_the_model_view_caches_what_the_live_frames_give(short_suite, tmp_path):
+    from cosfly_policy.training.dagger import DaggerConfig, SampleCache, run
+
+    suite_path, _ = short_suite
+    # The teacher flies every step, so both rounds visit the same states.
+    caches = {}
+    for view in ("", "160x90"):
+        cfg = DaggerConfig(suite=str(suite_path), rounds=1, episodes_per_round=1, beta0=1.0,
+                           steps_per_round=1, batch_size=2, workers=1, view=view)  # fmt: skip
+        run(cfg, tmp_path / (view or "live"))
+        cache = SampleCache(tmp_path / (view or "live"))
+        caches[view] = cache.batch(list(range(len(cache))))
+    (live_in, live_t), (view_in, view_t) = caches[""], caches["160x90"]
+    assert torch.equal(view_in.state, live_in.state) and torch.equal(view_t.chunk, live_t.chunk)
+    assert torch.equal(view_in.crop_box, live_in.crop_box)
+    # The crop is rendered on its own, pixel for pixel but for the rasteriser's edge ties.
+    assert float(((view_in.crop - live_in.crop).abs() > 1.5 / 255).float().mean()) < 1e-3
+    assert 0.0 < float((view_in.frames - live_in.frames).abs().mean()) < 0.05
+    with pytest.raises(ValueError, match="view: 100x50"):
+        run(DaggerConfig(suite=str(suite_path), view="100x50"), tmp_path / "bad")

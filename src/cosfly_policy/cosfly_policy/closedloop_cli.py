@@ -38,6 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--history", default="truth", choices=("truth", "predicted"))
     p.add_argument("--no-render", action="store_true",
                    help="skip the camera (only for policies that never read pixels)")  # fmt: skip
+    p.add_argument("--view", default="", metavar="WxH",
+                   help="render only what the model consumes: frames at WxH (160x90 or "
+                   "320x180) and the full-resolution crop (default: the "
+                   "camera's 640x360, as the ROS graph)")  # fmt: skip
     p.add_argument("--pursuit", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a PursuitConfig field (policy pursuit; repeatable)")  # fmt: skip
     p.add_argument("--shadow", action="store_true",
@@ -74,8 +78,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.print_ids:
         print(",".join(s.episode_id for s in specs))
         return 0
+    from cosfly_policy.runner import parse_view
+
+    try:
+        view = parse_view(args.view)
+    except ValueError as err:
+        raise SystemExit(f"--view: {err}") from None
     runner = ClosedLoopRunner(
-        render=not args.no_render, history=args.history, privileged=args.policy == "expert"
+        render=not args.no_render,
+        history=args.history,
+        privileged=args.policy == "expert",
+        view=view,
     )
     teach = {} if args.teacher is None else {"teacher": args.teacher, "expert_prob": 1.0,
                                               "rng": np.random.default_rng(0)}  # fmt: skip

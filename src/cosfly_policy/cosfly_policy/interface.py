@@ -19,7 +19,9 @@ from cosfly_sim.limits import ACTION_HORIZON, HISTORY_FRAMES, IMAGE_HEIGHT, IMAG
 class Window:
     """One decision's observation o_t = (I_{t-K+1:t}, l, s_t^prev).
 
-    frames:   (K, 360, 640, 3) uint8 RGB, oldest first; the last is the current frame.
+    frames:   (K, 360, 640, 3) uint8 RGB, oldest first; the last is the current frame. Or a
+              model view (K, 360 / s, 640 / s, 3) for a whole number s, rendered at that size
+              (``TrackingEnv(view=...)``), which then comes with its ``crop``.
     prompt:   the task / target prompt.
     poses:    (K, 4) UAV x, y, z, yaw at each frame (map, m and rad).
     boxes:    (K-1, 4) target boxes of the previous frames, 0-1000 grid, zeros if unknown.
@@ -27,6 +29,8 @@ class Window:
     step:     decision index in the episode, from 0.
     stamp:    sim time of the newest frame, seconds.
     privileged: simulator state only the expert may read (None for learned policies).
+    crop:     (c, c, 3) uint8, the current frame's full-resolution pixels at ``crop_origin``
+              (x0, y0), rendered on their own; only with a model view.
     """
 
     frames: np.ndarray
@@ -37,15 +41,38 @@ class Window:
     step: int = 0
     stamp: float = 0.0
     privileged: dict[str, Any] | None = None
+    crop: np.ndarray | None = None
+    crop_origin: tuple[int, int] | None = None
+
+    @property
+    def view_scale(self) -> int:
+        """s: camera pixels per frame pixel along each axis (1 for full frames)."""
+        return IMAGE_WIDTH // max(1, int(self.frames.shape[2]))
 
     def validate(self) -> None:
         """Raise ValueError naming the first field that is not a well-formed window."""
         k = HISTORY_FRAMES
         expected = (k, IMAGE_HEIGHT, IMAGE_WIDTH, 3)
-        if self.frames.shape != expected or self.frames.dtype != np.uint8:
+        s = self.view_scale
+        if (
+            self.frames.ndim != 4
+            or self.frames.dtype != np.uint8
+            or self.frames.shape != (k, IMAGE_HEIGHT // s, IMAGE_WIDTH // s, 3)
+            or IMAGE_WIDTH % s
+            or IMAGE_HEIGHT % s
+        ):
             raise ValueError(
-                f"frames: expected uint8 {expected}, got {self.frames.dtype} {self.frames.shape}"
+                f"frames: expected uint8 {expected} or a view of it divided by a whole number, "
+                f"got {self.frames.dtype} {self.frames.shape}"
             )
+        if s > 1 and (
+            self.crop is None
+            or self.crop_origin is None
+            or self.crop.dtype != np.uint8
+            or self.crop.ndim != 3
+            or self.crop.shape[2] != 3
+        ):
+            raise ValueError("crop: a model view needs its full-resolution uint8 (c, c, 3) crop")
         if self.poses.shape != (k, 4) or not np.all(np.isfinite(self.poses)):
             raise ValueError(f"poses: expected finite ({k}, 4), got {self.poses.shape}")
         if self.boxes.shape != (k - 1, 4) or not np.all(np.isfinite(self.boxes)):

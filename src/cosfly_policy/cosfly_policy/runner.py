@@ -13,6 +13,12 @@ A policy that raises or answers a non-finite chunk gets a hold (zero delta), cou
 
 ``render=False`` skips the camera: the window's frames are black. Only policies that never
 look at pixels (servo, pursuit, expert) may be scored that way; it is ~10x faster.
+
+``view=(width, height)`` renders only what CosFly-VLA consumes: each frame at that lower
+resolution and, per decision, the full-resolution crop around the last known box
+(``Window.crop``, through an off-axis frustum). The crop equals the live frame's pixels;
+the view is the camera's frame sampled once per view pixel instead of averaged
+(docs/benchmarks.md, "model view", measures both and what the policy flies on them).
 """
 
 from __future__ import annotations
@@ -26,6 +32,8 @@ from cosfly_sim.limits import ACTION_HORIZON, HISTORY_FRAMES, IMAGE_HEIGHT, IMAG
 
 from cosfly_policy.controller import RecedingHorizonController
 from cosfly_policy.interface import Policy, Prediction, Window
+from cosfly_policy.models.cosfly_vla.configuration import ProcessingConfig
+from cosfly_policy.models.cosfly_vla.processing import crop_origin, last_known_box
 from cosfly_policy.tracker_core import predicted_history
 
 HISTORY_MODES = ("truth", "predicted")
@@ -34,6 +42,7 @@ HISTORY_MODES = ("truth", "predicted")
 # "scene", the shipped trail-pursuit prior reading the frame (open streets, scene_cues.py;
 # not privileged), to distil those cues into a student whose own prior leaves them out.
 TEACHERS = ("expert", "correction", "scene")
+CROP_SIZE = ProcessingConfig().crop_size
 BLACK_FRAMES = np.zeros((HISTORY_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH, 3), np.uint8)
 
 
@@ -93,9 +102,13 @@ class ClosedLoopRunner:
         history: str = "truth",
         seed_offset: int = 0,
         privileged: bool = False,
+        view: tuple[int, int] | None = None,
+        crop_size: int = CROP_SIZE,
     ):
         """privileged: windows carry the live env, for the expert policy (``make_policy
-        ("expert")``) as the tracker's ``needs_privileged`` does; learned policies never."""
+        ("expert")``) as the tracker's ``needs_privileged`` does; learned policies never.
+        view, crop_size: the model view (module docstring); crop_size is the model's
+        ``ProcessingConfig.crop_size``."""
         from cosfly_sim.env import TrackingEnv
 
         if history not in HISTORY_MODES:
@@ -103,7 +116,9 @@ class ClosedLoopRunner:
         self.render = render
         self.history = history
         self.privileged = privileged
-        self.env = TrackingEnv(render=render, seed_offset=seed_offset)
+        self.view = view if render else None
+        self.crop_size = int(crop_size)
+        self.env = TrackingEnv(render=render, seed_offset=seed_offset, view=self.view)
         self.controller = RecedingHorizonController()
 
     def close(self) -> None:
@@ -117,6 +132,11 @@ class ClosedLoopRunner:
         else:
             boxes, visible = predicted_history(last)
         images = np.stack([f.image for f in recent]) if self.render else BLACK_FRAMES
+        crop = origin = None
+        if self.view is not None:
+            c = self.crop_size
+            origin = crop_origin(last_known_box(boxes), c)
+            crop = self.env.render_region(*origin, c, c)
         return Window(
             frames=images,
             prompt=prompt,
@@ -127,6 +147,8 @@ class ClosedLoopRunner:
             stamp=float(recent[-1].stamp),
             # The privileged expert (cosfly_sim.expert_policy) plans from the live env.
             privileged={PRIVILEGED_ENV: self.env} if self.privileged else None,
+            crop=crop,
+            crop_origin=origin,
         )
 
     # -- one decision at a time (RL rollouts drive the loop themselves) ----------------
@@ -259,6 +281,21 @@ class ClosedLoopRunner:
         else:
             base = np.zeros((ACTION_HORIZON, 4))
         return self.env.corrected_chunk(base)
+
+
+def parse_view(text: str) -> tuple[int, int] | None:
+    """Parse a model view: "160x90" -> (160, 90); "" -> None (the camera's own frames)."""
+    if not text:
+        return None
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"expected WIDTHxHEIGHT, got {text!r}") from None
+    s = IMAGE_WIDTH // max(width, 1)
+    # Coarser than 1/4 would leave the model's 160x90 frames and the scene cues' grid.
+    if (width * s, height * s) != (IMAGE_WIDTH, IMAGE_HEIGHT) or s not in (1, 2, 4):
+        raise ValueError(f"{text} is not {IMAGE_WIDTH}x{IMAGE_HEIGHT} divided by 1, 2 or 4")
+    return width, height
 
 
 def evenly_spaced(specs: list, count: int) -> list:

@@ -94,11 +94,39 @@ class Camera:
 
     def render(self, pose: np.ndarray) -> np.ndarray:
         """(H, W, 3) uint8 RGB seen from the UAV pose (x, y, z, yaw)."""
+        return self._draw(pose, self.k.width, self.k.height, self.projection, 0.0, 1.0)
+
+    def render_view(self, pose: np.ndarray, width: int, height: int) -> np.ndarray:
+        """(height, width, 3) uint8: the whole field of view at a lower resolution, one ray
+        through the centre of each ``W / width`` x ``H / height`` block of camera pixels
+        (what the model's downscaled frames are made of, at a fraction of the cost)."""
+        if self.k.width % width or self.k.height % height:
+            raise ValueError(f"view {width}x{height} must divide {self.k.width}x{self.k.height}")
+        scale = self.k.height / height
+        return self._draw(pose, width, height, self.projection, scale / 2 - 0.5, scale)
+
+    def render_region(self, pose: np.ndarray, x0: int, y0: int, width: int, height: int):
+        """(height, width, 3) uint8: camera pixels [x0, x0 + width) x [y0, y0 + height) at
+        full resolution, through an off-axis frustum (the model's crop, without the rest
+        of the frame)."""
+        k = self.k
+        if x0 < 0 or y0 < 0 or x0 + width > k.width or y0 + height > k.height:
+            raise ValueError(f"region {width}x{height} at ({x0}, {y0}) leaves the image")
+        n = k.near
+        projection = pb.computeProjectionMatrix(
+            (x0 - k.cx) / k.fx * n, (x0 + width - k.cx) / k.fx * n,
+            (k.cy - y0 - height) / k.fy * n, (k.cy - y0) / k.fy * n, n, k.far,
+        )  # fmt: skip
+        return self._draw(pose, width, height, projection, float(y0), 1.0)
+
+    def _draw(self, pose, width: int, height: int, projection, row0: float, row_step: float):
+        """Render through ``projection``; output row r is camera row row0 + r * row_step
+        (for the sky gradient, which is painted per camera row)."""
         _, _, rgba, depth, _ = pb.getCameraImage(
-            self.k.width,
-            self.k.height,
+            width,
+            height,
             self.view_matrix(pose),
-            self.projection,
+            projection,
             lightDirection=[0.4, 0.3, 1.0],
             lightColor=[1.0, 1.0, 0.97],
             lightAmbientCoeff=0.55,
@@ -109,14 +137,13 @@ class Camera:
             flags=pb.ER_NO_SEGMENTATION_MASK,
             physicsClientId=self.client,
         )
-        image = np.array(
-            np.asarray(rgba, dtype=np.uint8).reshape(self.k.height, self.k.width, 4)[:, :, :3]
-        )
+        image = np.array(np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3])
         # TinyRenderer leaves empty pixels white: paint them as sky (a vertical gradient).
-        sky = np.asarray(depth).reshape(self.k.height, self.k.width) >= 0.99999
+        sky = np.asarray(depth).reshape(height, width) >= 0.99999
         if sky.any():
             rows = np.nonzero(sky)[0]
-            image[sky] = self._sky[rows]
+            camera_rows = np.clip(np.rint(row0 + rows * row_step).astype(int), 0, self.k.height - 1)
+            image[sky] = self._sky[camera_rows]
         return image
 
     def project(self, pose: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -47,7 +47,7 @@ MAX_MAP_REUSES = 50
 class FrameRecord:
     frame: int
     stamp: float
-    image: np.ndarray | None  # (360, 640, 3) uint8 RGB; None when render=False
+    image: np.ndarray | None  # (360, 640, 3) uint8 RGB, or the view size; None when render=False
     uav_pose: np.ndarray  # (4,) x, y, z, yaw (map) at this frame
     truth: FrameTruth
 
@@ -84,12 +84,28 @@ class TrackingEnv:
     render=False skips the camera (truth and rays are still computed), which is how suites
     are graded. seed_offset changes the distractors' routes and clothing without touching
     the target, its route or the prompt (suites are graded with seed_offset=0).
+
+    view=(width, height) renders each frame at that lower resolution (``Camera.render_view``)
+    instead of the camera's own; ``render_region`` then renders any full-resolution part of
+    the newest frame on demand. That is what a model consumes (downscaled frames and a crop),
+    for a fraction of the cost (docs/benchmarks.md, "model view").
     """
 
     def __init__(
-        self, render: bool = True, seed_offset: int = 0, camera: CameraIntrinsics = DEFAULT_CAMERA
+        self,
+        render: bool = True,
+        seed_offset: int = 0,
+        camera: CameraIntrinsics = DEFAULT_CAMERA,
+        view: tuple[int, int] | None = None,
     ):
+        if view is not None and (camera.width % view[0] or camera.height % view[1]
+                                 or camera.width // view[0] != camera.height // view[1]):  # fmt: skip
+            raise ValueError(
+                f"view {view[0]}x{view[1]} must be {camera.width}x{camera.height} divided by "
+                "one whole number"
+            )
         self.render = render
+        self.view = view
         self.seed_offset = int(seed_offset)
         self.client = pb.connect(pb.DIRECT)
         self.intrinsics = camera
@@ -109,6 +125,7 @@ class TrackingEnv:
         self._names: dict[int, BodyInfo] = {}
         self._path_cache: dict[str, np.ndarray] = {}
         self._reuses = 0
+        self._newest_pose: np.ndarray | None = None  # the pose the newest frame was seen from
 
     # --- episode lifecycle --------------------------------------------------------------
     def close(self) -> None:
@@ -245,8 +262,15 @@ class TrackingEnv:
         for ped in self.distractors:
             ped.update(stamp)
         self.uav.place(pose[:3])
-        image = self.camera.render(pose) if self.render else None
+        image = None
+        if self.render:
+            image = (
+                self.camera.render(pose)
+                if self.view is None
+                else self.camera.render_view(pose, *self.view)
+            )
         truth = self.truth(frame, stamp, pose)
+        self._newest_pose = pose.copy()
         return FrameRecord(frame, stamp, image, pose.copy(), truth)
 
     def truth(self, frame: int, stamp: float, pose: np.ndarray) -> FrameTruth:
@@ -295,6 +319,13 @@ class TrackingEnv:
             path, _, _ = expert_rollout(self.spec)
             self._path_cache[key] = path
         return self._path_cache[key].copy()
+
+    def render_region(self, x0: int, y0: int, width: int, height: int) -> np.ndarray:
+        """(height, width, 3) uint8: full-resolution pixels [x0, x0 + width) x [y0, y0 +
+        height) of the newest frame (the scene has not moved since it was produced)."""
+        if self._newest_pose is None:
+            raise RuntimeError("reset() before render_region()")
+        return self.camera.render_region(self._newest_pose, x0, y0, width, height)
 
     def camera_info(self) -> CameraIntrinsics:
         return self.intrinsics

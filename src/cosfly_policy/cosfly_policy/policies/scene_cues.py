@@ -28,13 +28,20 @@ import math
 
 import numpy as np
 from cosfly_sim.camera import DEFAULT_CAMERA, CameraIntrinsics, pixel_rays
+from cosfly_sim.limits import IMAGE_WIDTH
 
-STRIDE = 4  # pixels between samples in both directions
+STRIDE = 4  # camera pixels between samples in both directions
 
 
 def _samples(image: np.ndarray) -> np.ndarray:
-    """(H/STRIDE, W/STRIDE, 3) int16: the sampled pixels."""
-    return image[STRIDE // 2 :: STRIDE, STRIDE // 2 :: STRIDE].astype(np.int16)
+    """(H/STRIDE, W/STRIDE, 3) int16: the sampled pixels, the same grid for the camera's
+    frame and for a model view of it (``Window.view_scale``) as coarse as one sample per
+    view pixel."""
+    scale = IMAGE_WIDTH // image.shape[1]
+    if STRIDE % scale:
+        raise ValueError(f"a {image.shape[1]}-pixel-wide view is too coarse for the cues")
+    step = STRIDE // scale
+    return image[step // 2 :: step, step // 2 :: step].astype(np.int16)
 
 
 def sky_mask(image: np.ndarray) -> np.ndarray:

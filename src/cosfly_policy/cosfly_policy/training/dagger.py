@@ -103,6 +103,10 @@ class DaggerConfig:
     # protocol, or "predicted", the policy's own last box and visibility, so that the heads
     # train on the drift their own errors cause (the labels are the true box either way).
     history: str = "truth"
+    # The rounds render only what the model consumes (runner.parse_view: "160x90" or
+    # "320x180", about 4.9x / 2.6x fewer milliseconds a decision; bench/model_view.py), ""
+    # the camera's 640x360 frames. The cache stores the same tensors either way.
+    view: str = ""
 
     def prior_config(self):
         """The student's PursuitConfig (ValueError on a malformed override)."""
@@ -317,19 +321,20 @@ def round_metadata(stage: str, cfg: DaggerConfig, stats: dict) -> dict:
 
 def collect_episode(args: tuple) -> tuple[str, int, int]:
     """Worker: fly one episode, write its shard. -> (episode_id, samples, holds)."""
-    ckpt, spec_dict, beta, seed, shard, teacher, prior_config, history = args
+    ckpt, spec_dict, beta, seed, shard, teacher, prior_config, history, view = args
     torch.set_num_threads(1)
     from cosfly_sim.episode import EpisodeSpec
 
     from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
-    from cosfly_policy.runner import ClosedLoopRunner
+    from cosfly_policy.runner import ClosedLoopRunner, parse_view
 
     spec = EpisodeSpec.from_dict(spec_dict)
     # The round flies what it trains: the whole residual, whatever a checkpoint serves with,
     # over the run's own prior (prior_overrides), whatever the init checkpoint recorded.
     policy = CosFlyVLAPolicy(checkpoint=ckpt, flow_source="mean", seed=seed, residual_scale=1.0,
                              prior_config=prior_config)  # fmt: skip
-    runner = ClosedLoopRunner(render=True, history=history)
+    runner = ClosedLoopRunner(render=True, history=history, view=parse_view(view),
+                              crop_size=policy.config.processing.crop_size)  # fmt: skip
     try:
         run = runner.fly(policy, spec, label=True, expert_prob=beta, teacher=teacher,
                          rng=np.random.default_rng(seed), keep=True)  # fmt: skip
@@ -414,10 +419,14 @@ def _train_steps(model: CosFlyVLA, cache: SampleCache, cfg: DaggerConfig, r: int
 def run(cfg: DaggerConfig, out: Path) -> Path:
     from cosfly_sim.suites import load_suite
 
-    from cosfly_policy.runner import HISTORY_MODES, evenly_spaced
+    from cosfly_policy.runner import HISTORY_MODES, evenly_spaced, parse_view
 
     if cfg.history not in HISTORY_MODES:
         raise ValueError(f"history must be one of {HISTORY_MODES}, got {cfg.history!r}")
+    try:
+        parse_view(cfg.view)
+    except ValueError as err:
+        raise ValueError(f"view: {err}") from None
     if cfg.head != "flow":
         raise ValueError(f"head {cfg.head}: a retrain on cached decisions only (--cache-from)")
     out.mkdir(parents=True, exist_ok=True)
@@ -452,7 +461,8 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
             shard = rdir / f"shard-{e:03d}-{spec.episode_id}"
             if not shard.exists():
                 jobs.append((str(ckpt), spec.to_dict(), beta, cfg.seed * 7919 + r * 101 + e,
-                             str(shard), cfg.teacher, prior_config, cfg.history))  # fmt: skip
+                             str(shard), cfg.teacher, prior_config, cfg.history,
+                             cfg.view))  # fmt: skip
         t0 = time.monotonic()
         log.info("round %d: %d episodes to fly (beta %.2f) with %s", r, len(jobs), beta, ckpt)
         with mp.get_context("spawn").Pool(cfg.workers) as pool:
@@ -536,6 +546,7 @@ OPTION_HELP = {
     "head": "flow (CosFly-VLA) or tokens (the OpenVLA-style head; with --cache-from)",
     "box_frame": "image, or crop: the box relative to the crop around the last known box",
     "history": "history the rounds' windows carry: truth, or predicted (the policy's own boxes)",
+    "view": "render only what the model consumes: 160x90 or 320x180 (default: 640x360 frames)",
 }
 
 

@@ -161,7 +161,9 @@ def last_known_box(boxes: np.ndarray) -> np.ndarray | None:
     return None
 
 
-def _crop_origin(box: np.ndarray | None, size: int) -> tuple[int, int]:
+def crop_origin(box: np.ndarray | None, size: int) -> tuple[int, int]:
+    """(x0, y0) camera pixels of the size x size crop centred on ``box`` (0-1000 grid; the
+    image centre without one), kept inside the image."""
     if box is None:
         cx, cy = IMAGE_WIDTH / 2, IMAGE_HEIGHT / 2
     else:
@@ -173,13 +175,15 @@ def _crop_origin(box: np.ndarray | None, size: int) -> tuple[int, int]:
 
 
 def frames_to_model(frames: np.ndarray, cfg: ProcessingConfig) -> torch.Tensor:
-    """(K, 360, 640, 3) uint8 -> (K, 3, h, w) float32 in [0, 1] by area averaging."""
+    """(K, H, W, 3) uint8, the camera's 360x640 or a model view of it -> (K, 3, h, w)
+    float32 in [0, 1] by area averaging."""
     h, w = cfg.frame_size
-    if IMAGE_HEIGHT % h or IMAGE_WIDTH % w:
-        raise ValueError(f"frame_size {cfg.frame_size} must divide {IMAGE_HEIGHT}x{IMAGE_WIDTH}")
+    height, width = frames.shape[1:3]
+    if height % h or width % w:
+        raise ValueError(f"frame_size {cfg.frame_size} must divide the frames' {height}x{width}")
     x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float()
-    if (h, w) != (IMAGE_HEIGHT, IMAGE_WIDTH):
-        x = F.avg_pool2d(x, kernel_size=(IMAGE_HEIGHT // h, IMAGE_WIDTH // w))
+    if (h, w) != (height, width):
+        x = F.avg_pool2d(x, kernel_size=(height // h, width // w))
     return x.mul_(1.0 / 255.0)
 
 
@@ -292,8 +296,17 @@ def process_window(
     frames = frames_to_model(window.frames, cfg)
     box = last_known_box(np.asarray(window.boxes))
     c = cfg.crop_size
-    x0, y0 = _crop_origin(box, c)
-    crop = torch.from_numpy(np.ascontiguousarray(window.frames[-1, y0 : y0 + c, x0 : x0 + c]))
+    x0, y0 = crop_origin(box, c)
+    if window.crop is None:
+        pixels = window.frames[-1, y0 : y0 + c, x0 : x0 + c]
+    elif window.crop.shape[:2] != (c, c) or tuple(window.crop_origin) != (x0, y0):
+        raise ValueError(
+            f"crop: expected {c}x{c} at {(x0, y0)} (the last known box), got "
+            f"{window.crop.shape[1]}x{window.crop.shape[0]} at {tuple(window.crop_origin)}"
+        )
+    else:
+        pixels = window.crop
+    crop = torch.from_numpy(np.ascontiguousarray(pixels))
     crop = crop.permute(2, 0, 1).float().mul_(1.0 / 255.0)
     crop_box = torch.tensor(
         [x0 / IMAGE_WIDTH, y0 / IMAGE_HEIGHT, (x0 + c) / IMAGE_WIDTH, (y0 + c) / IMAGE_HEIGHT,
