@@ -1,0 +1,112 @@
+"""How well a checkpoint's action expert fits its cached action labels (a diagnostic).
+
+For a prior-residual checkpoint the label is the teacher's chunk minus the prior's, in the
+model's units; the question each DAgger round has to answer before it is flown is whether
+the flow expert answers it as a function of the observation (R^2 above 0) or only its
+marginal (spread near zero, R^2 about 0). Reports, for the first step of the chunk, per
+axis (forward, left, up in m, yaw in degrees; the heading frame): the label's and the prediction's
+standard deviation, R^2, and, where the label moves sideways by more than ``--side-m``, how
+often the prediction moves to the same side.
+
+    python bench/residual_fit.py --checkpoint runs/dagger-v8/round-2/checkpoint \\
+        --cache runs/dagger-v8 --samples 512 --json
+
+The samples are drawn (seeded) from every shard of the cache; when the checkpoint was
+trained on that cache this is an in-sample fit, which says whether the labels were learnt
+at all, not whether they generalise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint
+from cosfly_policy.training.dagger import SampleCache
+
+AXES = ("forward", "left", "up", "yaw")
+
+
+def fit_report(pred: np.ndarray, label: np.ndarray, scales: np.ndarray, side_m: float) -> dict:
+    """pred, label: (N, 4) first-step residuals in model units; scales (4,) to metres."""
+    report = {}
+    for k, axis in enumerate(AXES):
+        y, p = label[:, k], pred[:, k]
+        var = float(np.var(y))
+        r2 = 1.0 - float(np.mean((y - p) ** 2)) / var if var > 0 else float("nan")
+        report[axis] = {
+            "label_std": float(np.std(y) * scales[k]),
+            "pred_std": float(np.std(p) * scales[k]),
+            "r2": r2,
+        }
+    lateral_m = label[:, 1] * scales[1]
+    sideways = np.abs(lateral_m) > side_m
+    same = np.sign(pred[sideways, 1]) == np.sign(label[sideways, 1])
+    report["sideways_labels"] = int(sideways.sum())
+    report["same_side"] = float(same.mean()) if sideways.any() else float("nan")
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", required=True, help="checkpoint directory")
+    p.add_argument("--cache", required=True, help="DAgger run folder(s), comma-separated")
+    p.add_argument("--samples", type=int, default=512, help="decisions drawn from the cache")
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--side-m", type=float, default=0.5,
+                   help="a label moves sideways when its first step does by more than this")  # fmt: skip
+    p.add_argument("--flow-source", choices=("mean", "noise"), default=None,
+                   help="integrate the flow from x0 = 0 or from noise (default: the checkpoint's)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    args = p.parse_args(argv)
+
+    torch.set_num_threads(1)
+    model = load_checkpoint(args.checkpoint).eval()
+    if model.config.processing.prior == "none":
+        print("this checkpoint predicts whole chunks, not residuals over a prior", file=sys.stderr)
+    cache = SampleCache([Path(c) for c in args.cache.split(",")])
+    if len(cache) == 0:
+        print(f"no cached decisions under {args.cache}", file=sys.stderr)
+        return 2
+    rows = np.random.default_rng(args.seed).permutation(len(cache))[: args.samples]
+    flow_source = args.flow_source or model.metadata.get("flow_source", "noise")
+    gen = torch.Generator().manual_seed(args.seed)
+    preds, labels = [], []
+    with torch.no_grad():
+        for start in range(0, len(rows), args.batch):
+            inputs, targets = cache.batch([int(r) for r in rows[start : start + args.batch]])
+            x0 = None  # "noise": the paper's sampling, one draw per decision
+            if flow_source == "mean":
+                cfg = model.config.action_expert
+                x0 = torch.zeros((len(targets.chunk), cfg.horizon, cfg.action_dim))
+            preds.append(model.sample(inputs, x0=x0, generator=gen).chunk[:, 0].numpy())
+            labels.append(targets.chunk[:, 0].numpy())
+    # The cache holds labels in the unscaled model units; a checkpoint trained with
+    # --label-scale predicts them multiplied, and its normaliser's scales are divided to
+    # match, so both go to metres (degrees for yaw) through those scales.
+    label_scale = float(model.metadata.get("label_scale", 1.0))
+    scales = np.asarray(model.normaliser.scales, np.float64)
+    labels = np.concatenate(labels) * label_scale
+    report = fit_report(np.concatenate(preds), labels, scales, args.side_m)
+    report.update(checkpoint=args.checkpoint, cache=args.cache, samples=int(len(rows)),
+                  flow_source=flow_source)  # fmt: skip
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        for axis in AXES:
+            r = report[axis]
+            print(f"{axis:8s} label std {r['label_std']:.3f}  pred std {r['pred_std']:.3f}  "
+                  f"R^2 {r['r2']:+.2f}")  # fmt: skip
+        print(
+            f"same side on {report['sideways_labels']} sideways labels: {report['same_side']:.0%}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
