@@ -13,7 +13,9 @@ often the prediction moves to the same side.
 
 The samples are drawn (seeded) from every shard of the cache; when the checkpoint was
 trained on that cache this is an in-sample fit, which says whether the labels were learnt
-at all, not whether they generalise.
+at all, not whether they generalise. The labels are the cache's stored ones, so the
+checkpoint should share the run's parameterisation (heading frame, prior); an ablation
+retrained with other settings reads its labels through ``SampleCache(model_config=...)``.
 """
 
 from __future__ import annotations
