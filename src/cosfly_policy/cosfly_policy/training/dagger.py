@@ -104,7 +104,7 @@ class DaggerConfig:
     # train on the drift their own errors cause (the labels are the true box either way).
     history: str = "truth"
     # The rounds render only what the model consumes (runner.parse_view: "160x90" or
-    # "320x180", about 4.9x / 2.6x fewer milliseconds a decision; bench/model_view.py), ""
+    # "320x180", about 4.7x / 2.6x the frames per second; bench/model_view.py), ""
     # the camera's 640x360 frames. The cache stores the same tensors either way.
     view: str = ""
 
