@@ -103,5 +103,13 @@ def test_the_cli_scores_selects_and_shadows(short_suite, tmp_path, capsys):
     first = data["summary"]["first_de_m"]
     assert first["windows"] == sum(e["steps"] for e in data["episodes"])
     assert first["hold"] > 0  # the expert moved, so standing still is an error
+    assert first["teacher"] == "expert"
+    # Against the teacher a residual learns (the prior's chunk, corrected by the map's ray
+    # tests), the prior's own first waypoint is closer than to the expert's 28 m move.
+    argv[argv.index("--json") + 1] = str(tmp_path / "shadow-correction.json")
+    assert main([*argv, "--teacher", "correction"]) == 0
+    taught = json.loads((tmp_path / "shadow-correction.json").read_text())["summary"]["first_de_m"]
+    assert taught["teacher"] == "correction" and taught["windows"] > 0
+    assert taught["policy"] < first["policy"]
     with pytest.raises(SystemExit):
         main(["--suite", str(suite_path), "--policy", "pursuit", "--pursuit", "nope=1"])

@@ -4,6 +4,7 @@ caches and trains; resumes skip finished work and refuse a changed config."""
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -134,10 +135,13 @@ def test_a_round_flies_trains_and_resumes(short_suite, tmp_path):
     from cosfly_policy.training.dagger import base_normaliser, init_model, retrain
 
     scaled = DaggerConfig(suite=str(suite_path), rounds=1, steps_per_round=2, batch_size=2,
-                          weight_decay=0.0, label_scale=4.0, action_loss_only=True)  # fmt: skip
+                          weight_decay=0.0, label_scale=4.0, action_loss_only=True,
+                          teacher="scene")  # fmt: skip
     model = load_checkpoint(retrain(scaled, out, tmp_path / "scaled"))
     fresh = init_model("", scaled)
     assert model.metadata["label_scale"] == 4.0 and model.metadata["action_loss_only"]
+    # The labels are the cache's (its run's teacher), whatever the retrain's --teacher says.
+    assert model.metadata["teacher"] == cfg.teacher == "expert"
     assert model.config.loss.box == fresh.config.loss.box > 0.0
     for a, b in zip(model.box_head.parameters(), fresh.box_head.parameters(), strict=True):
         assert torch.equal(a, b)
@@ -164,9 +168,21 @@ def test_a_round_flies_trains_and_resumes(short_suite, tmp_path):
 
     tokens = DaggerConfig(suite=str(suite_path), rounds=1, steps_per_round=2, batch_size=2,
                           head="tokens")  # fmt: skip
-    policy = make_policy("openvla-style", checkpoint=retrain(tokens, out, tmp_path / "tokens"))
+    first = retrain(tokens, out, tmp_path / "tokens")
+    policy = make_policy("openvla-style", checkpoint=first)
     assert policy.model.config.vla.processing == init_model("", tokens).config.processing
     assert policy.model.metadata["head"] == "tokens" and policy.prior is not None
+    # A second stage from the token checkpoint keeps its decoder (a new one would start
+    # from a fresh init) and trains it further; one with another parameterisation is refused.
+    from cosfly_policy.policies.openvla_style import load_openvla_checkpoint
+
+    more = DaggerConfig(**{**asdict(tokens), "init_from": str(first), "lr": 1e-9})
+    later = load_openvla_checkpoint(retrain(more, out, tmp_path / "tokens-more"))
+    before = policy.model.decoder.state_dict()
+    for name, weight in later.decoder.state_dict().items():
+        assert torch.allclose(weight, before[name], atol=1e-6), name
+    with pytest.raises(ValueError, match="processing differs"):
+        retrain(DaggerConfig(**{**asdict(more), "egocentric": False}), out, tmp_path / "x")
     zero_bin = int(policy.model.tokenizer.to_bins(torch.zeros(1)))
     torch.nn.init.zeros_(policy.model.decoder.out.weight)
     with torch.no_grad():

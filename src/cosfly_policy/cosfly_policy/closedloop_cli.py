@@ -45,9 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pursuit", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a PursuitConfig field (policy pursuit; repeatable)")  # fmt: skip
     p.add_argument("--shadow", action="store_true",
-                   help="open loop: the expert flies, the policy answers every decision; "
-                   "report the first waypoint's error against the expert's beside a "
-                   "constant-velocity extrapolation of the pose history")  # fmt: skip
+                   help="open loop: the teacher (--teacher; default the expert) flies, the "
+                   "policy answers every decision; report the first waypoint's error "
+                   "against the teacher's beside a constant-velocity extrapolation of the "
+                   "pose history")  # fmt: skip
     p.add_argument("--teacher", default=None, choices=TEACHERS,
                    help="a DAgger teacher that flies every step instead of the policy "
                    "(expert; correction: the policy's prior chunk corrected with the map's "
@@ -99,7 +100,8 @@ def main(argv: list[str] | None = None) -> int:
         for i, spec in enumerate(specs):
             if args.shadow:
                 run = runner.fly(policy, spec, expert_prob=1.0, label=True, keep=True,
-                                 rng=np.random.default_rng(0))  # fmt: skip
+                                 rng=np.random.default_rng(0),
+                                 teacher=args.teacher or "expert")  # fmt: skip
                 shadow.extend(first_waypoint_errors(run))
                 run.decisions = []
             else:
@@ -122,7 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     summary = {"policy": args.policy, "holds": sum(r.holds for r in runs)}
     if shadow:
         err = np.array(shadow)
-        summary["first_de_m"] = {"policy": float(err[:, 0].mean()),
+        summary["first_de_m"] = {"teacher": args.teacher or "expert",
+                                 "policy": float(err[:, 0].mean()),
                                  "constant_velocity": float(err[:, 1].mean()),
                                  "hold": float(err[:, 2].mean()), "windows": len(err)}  # fmt: skip
     summary["wall_s"] = round(time.monotonic() - t0, 1)
@@ -149,7 +152,7 @@ def headline(report: dict) -> str:
 
 
 def first_waypoint_errors(run) -> list[tuple[float, float, float]]:
-    """Per decision: |first waypoint - the expert's| (m, 3-D) for the policy's chunk, for a
+    """Per decision: |first waypoint - the teacher's| (m, 3-D) for the policy's chunk, for a
     constant-velocity extrapolation of the window's last two poses over one decision
     step, and for holding still."""
     from cosfly_sim.limits import FRAMES_PER_STEP

@@ -381,6 +381,32 @@ def token_head_over(model: CosFlyVLA):
     return tokens
 
 
+def is_token_checkpoint(path: str) -> bool:
+    """Whether ``path`` holds an OpenVLA-style (token head) checkpoint."""
+    from cosfly_policy.policies.openvla_style import FORMAT
+
+    doc = Path(path) / "config.json" if path else None
+    if doc is None or not doc.exists():
+        return False
+    try:
+        return json.loads(doc.read_text()).get("format") == FORMAT
+    except (OSError, ValueError):
+        return False  # load_checkpoint names what is wrong with it
+
+
+def continue_token_head(cfg: DaggerConfig):
+    """A token-head checkpoint trained further: every weight kept, the decoder included,
+    so a baseline's budget can be spent in stages as CosFly-VLA's rounds and fit are."""
+    from cosfly_policy.policies.openvla_style import load_openvla_checkpoint
+
+    model = load_openvla_checkpoint(cfg.init_from)
+    wanted = cfg.model_config(model.config.vla).processing
+    if model.config.vla.processing != wanted:
+        raise ValueError(f"{cfg.init_from}: its processing differs from this retrain's "
+                         f"({model.config.vla.processing} vs {wanted})")  # fmt: skip
+    return model
+
+
 def _train_steps(model: CosFlyVLA, cache: SampleCache, cfg: DaggerConfig, r: int) -> dict:
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + r)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -506,21 +532,39 @@ def retrain(cfg: DaggerConfig, cache_dir: Path | list[Path], out: Path) -> Path:
     if cfg.head == "tokens" and cfg.label_scale != 1.0:
         raise ValueError("head tokens: the bins cover the unscaled range; use label_scale 1")
     caches = cache_dir if isinstance(cache_dir, list) else [cache_dir]
-    model = init_model(cfg.init_from, cfg)
-    cache = SampleCache(caches, model_config=model.config)
+    if cfg.head == "tokens" and is_token_checkpoint(cfg.init_from):
+        model = continue_token_head(cfg)
+        cache = SampleCache(caches, model_config=model.config.vla)
+    else:
+        model = init_model(cfg.init_from, cfg)
+        cache = SampleCache(caches, model_config=model.config)
+        if cfg.head == "tokens":
+            model = token_head_over(model)
     if not len(cache):
         raise ValueError(f"no cached decisions (round-*/shard-*) under {cache_dir}")
-    if cfg.head == "tokens":
-        model = token_head_over(model)
     budget = DaggerConfig(**{**asdict(cfg), "steps_per_round": cfg.rounds * cfg.steps_per_round})
     log.info("retrain: %d steps on %d cached decisions of %s", budget.steps_per_round,
              len(cache), cache_dir)  # fmt: skip
     stats = train_round(model, cache, budget, 0)
     _, save = checkpoint_io(cfg.head)
-    save(model, ckpt, round_metadata("dagger-retrain", cfg, stats))
+    labelled = replace(cfg, teacher=cache_teachers(caches) or cfg.teacher)
+    save(model, ckpt, round_metadata("dagger-retrain", labelled, stats))
     (out / "retrain.json").write_text(json.dumps({"cache": [str(c) for c in caches],
                                                   **asdict(cfg), **stats}, indent=1))  # fmt: skip
     return ckpt
+
+
+def cache_teachers(caches: list[Path]) -> str:
+    """Who labelled these runs' decisions (their dagger_config.json; comma-joined where
+    they differ), "" where no run says: a retrain's labels are theirs, not --teacher's."""
+    teachers = []
+    for run in caches:
+        path = Path(run) / "dagger_config.json"
+        if path.exists():
+            teacher = json.loads(path.read_text()).get("teacher", "")
+            if teacher and teacher not in teachers:
+                teachers.append(teacher)
+    return ",".join(teachers)
 
 
 OPTION_HELP = {
