@@ -82,10 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     with torch.no_grad():
         for start in range(0, len(rows), args.batch):
             inputs, targets = cache.batch([int(r) for r in rows[start : start + args.batch]])
-            x0 = None  # "noise": the paper's sampling, one draw per decision
-            if flow_source == "mean":
-                cfg = model.config.action_expert
-                x0 = torch.zeros((len(targets.chunk), cfg.horizon, cfg.action_dim))
+            x0 = model.flow_start(len(targets.chunk), flow_source)
             preds.append(model.sample(inputs, x0=x0, generator=gen).chunk[:, 0].numpy())
             labels.append(targets.chunk[:, 0].numpy())
     # The cache holds labels in the unscaled model units; a checkpoint trained with

@@ -77,3 +77,7 @@ def test_flow_mean_serving_is_the_euler_integral_from_zero():
     np.testing.assert_allclose(first, model.normaliser.to_wire(expected), rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="flow_source"):
         CosFlyVLAPolicy(config=CosFlyVLAConfig.tiny(), flow_source="zero")
+    assert model.flow_start(3, "noise") is None  # sample() draws it per decision
+    assert torch.equal(model.flow_start(3, "mean"), zero.expand(3, -1, -1))
+    with pytest.raises(ValueError, match="flow source"):
+        model.flow_start(1, "zero")

@@ -146,14 +146,10 @@ class CosFlyVLAPolicy:
         start = time.perf_counter()
         prior = self.prior_inputs(window)
         inputs = process_window(window, self.config.processing, self.config.scales, prior)
-        x0 = None
-        if self.flow_source == "mean":
-            cfg = self.config.action_expert
-            x0 = torch.zeros((1, cfg.horizon, cfg.action_dim), device=self.device)
         out = self.model.sample(
             inputs,
             steps=self.flow_steps,
-            x0=x0,
+            x0=self.model.flow_start(1, self.flow_source),
             generator=self.generator,
             think=self.think,
             max_think_tokens=self.max_think_tokens,

@@ -36,7 +36,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint, save_checkpoint
+from cosfly_policy.models.cosfly_vla.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    read_checkpoint_doc,
+    save_checkpoint,
+)
 from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
 from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
 from cosfly_policy.models.cosfly_vla.processing import (
@@ -382,16 +387,17 @@ def token_head_over(model: CosFlyVLA):
 
 
 def is_token_checkpoint(path: str) -> bool:
-    """Whether ``path`` holds an OpenVLA-style (token head) checkpoint."""
+    """Whether ``path`` holds an OpenVLA-style (token head) checkpoint; anything else goes
+    to ``init_model``, whose loader names what is wrong with it."""
     from cosfly_policy.policies.openvla_style import FORMAT
 
-    doc = Path(path) / "config.json" if path else None
-    if doc is None or not doc.exists():
+    if not path:
         return False
     try:
-        return json.loads(doc.read_text()).get("format") == FORMAT
-    except (OSError, ValueError):
-        return False  # load_checkpoint names what is wrong with it
+        read_checkpoint_doc(path, fmt=FORMAT)
+    except CheckpointError:
+        return False
+    return True
 
 
 def continue_token_head(cfg: DaggerConfig):
@@ -550,7 +556,7 @@ def retrain(cfg: DaggerConfig, cache_dir: Path | list[Path], out: Path) -> Path:
     labelled = replace(cfg, teacher=cache_teachers(caches) or cfg.teacher)
     save(model, ckpt, round_metadata("dagger-retrain", labelled, stats))
     (out / "retrain.json").write_text(json.dumps({"cache": [str(c) for c in caches],
-                                                  **asdict(cfg), **stats}, indent=1))  # fmt: skip
+                                                  **asdict(labelled), **stats}, indent=1))  # fmt: skip
     return ckpt
 
 

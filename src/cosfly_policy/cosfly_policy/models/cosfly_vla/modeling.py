@@ -167,6 +167,16 @@ class CosFlyVLA(nn.Module):
         hidden = out.hidden[:, :-1][mask]
         return lm_loss(self.backbone.lm_logits(hidden), out.input_ids[:, 1:][mask])
 
+    def flow_start(self, batch: int, source: str) -> torch.Tensor | None:
+        """x0 for ``sample``: (batch, H_a, A) zeros for "mean" (the flow's mean answer),
+        None for "noise" (drawn per decision, the paper's sampling)."""
+        if source == "noise":
+            return None
+        if source != "mean":
+            raise ValueError(f"flow source: expected 'noise' or 'mean', got {source!r}")
+        cfg = self.config.action_expert
+        return torch.zeros((batch, cfg.horizon, cfg.action_dim), device=self.device)
+
     @torch.no_grad()
     def sample(
         self,
