@@ -620,9 +620,16 @@ class VehicleEmulator:
         return min(cfg.position_gain * distance, math.sqrt(2.0 * 0.5 * cfg.max_accel * distance))
 
     def _physics(self, now: float, dt: float) -> None:
-        s, cfg = self.state, self.config
+        # An autopilot's controller runs at a fixed rate however late this thread wakes:
+        # one long step of the position law would overshoot and ring on a loaded machine.
         if dt <= 0:
             return
+        substeps = max(1, math.ceil(dt * self.config.rate_hz - 1e-6))
+        for _ in range(substeps):
+            self._physics_step(dt / substeps)
+
+    def _physics_step(self, dt: float) -> None:
+        s, cfg = self.state, self.config
         moving = s.armed and s.flying
         if not moving:
             s.vel = [0.0, 0.0, 0.0]

@@ -40,4 +40,12 @@ def fly_to_rest(
         speed = math.hypot(*emulator.state.vel)
         return pose is not None and distance(pose.as_tuple(), goal) < tol and speed < 0.2
 
-    return wait_until(settled, timeout)
+    if wait_until(settled, timeout):
+        return True
+    # pytest shows a failing test's stdout: say where the vehicle ended up and why
+    print(
+        f"not at rest at {goal} within {tol} m after {timeout} s: bridge pose {bridge.pose()}, "
+        f"target {bridge.target()}, vehicle at {emulator.position_enu()} moving "
+        f"{emulator.state.vel} toward {emulator.state.target}; {bridge.status()}"
+    )
+    return False

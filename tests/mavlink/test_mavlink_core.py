@@ -184,7 +184,8 @@ def test_bad_input_from_the_vehicle_is_dropped(autopilot, flying):
     assert decision.accepted
     assert decision.target.x == pytest.approx(truth[0] + 2.0, abs=0.3)  # the true pose, not +100 m
     assert decision.target.y == pytest.approx(truth[1], abs=0.3)
-    assert fly_to_rest(bridge, emulator, (truth[0] + 2.0, truth[1], truth[2]), tol=0.3)
+    target = decision.target
+    assert fly_to_rest(bridge, emulator, (target.x, target.y, target.z), tol=0.1)
 
     # a position stream that stops: the pose goes stale and no new target is computed
     emulator.freeze_positions = True

@@ -4,7 +4,7 @@ caches and trains; resumes skip finished work and refuse a changed config."""
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
@@ -201,6 +201,52 @@ def test_a_round_flies_trains_and_resumes(short_suite, tmp_path):
         retrain(DaggerConfig(head="tokens", label_scale=4.0), out, tmp_path / "bad")
     with pytest.raises(ValueError, match="retrain on cached decisions only"):
         run(DaggerConfig(head="tokens"), tmp_path / "no-flights")
+
+
+def test_a_killed_round_resumes_its_training_where_it_stopped(short_suite, tmp_path, monkeypatch):
+    """Step checkpoints: a round stopped between saves, rerun, ends with the weights of an
+    uninterrupted run; progress saved under another config is refused by name."""
+    import cosfly_policy.training.dagger as dagger
+
+    suite_path, _ = short_suite
+    flights = dagger.DaggerConfig(suite=str(suite_path), rounds=1, episodes_per_round=1,
+                                  steps_per_round=0, batch_size=2, workers=1)  # fmt: skip
+    out = tmp_path / "dagger"
+    dagger.run(flights, out)
+    cache = dagger.SampleCache(out)
+    cfg = replace(flights, steps_per_round=5)
+    start = out / "round-init"
+    whole = dagger.load_checkpoint(start)
+    dagger.train_round(whole, cache, cfg, 1)
+
+    monkeypatch.setattr(dagger, "SAVE_EVERY", 2)
+    progress = tmp_path / "train-progress.pt"
+    batches = cache.batch
+
+    def killed_at_step_3(rows):
+        if killed_at_step_3.calls == 3:
+            raise KeyboardInterrupt  # the process dies after the save at step 2
+        killed_at_step_3.calls += 1
+        return batches(rows)
+
+    killed_at_step_3.calls = 0
+    monkeypatch.setattr(cache, "batch", killed_at_step_3)
+    with pytest.raises(KeyboardInterrupt):
+        dagger.train_round(dagger.load_checkpoint(start), cache, cfg, 1, progress)
+    assert progress.exists()
+    monkeypatch.setattr(cache, "batch", batches)
+    with pytest.raises(ValueError, match="train-progress.pt.*different config"):
+        dagger.train_round(dagger.load_checkpoint(start), cache, replace(cfg, lr=1e-3), 1, progress)
+    resumed = dagger.load_checkpoint(start)
+    stats = dagger.train_round(resumed, cache, cfg, 1, progress)
+    assert not progress.exists() and np.isfinite(stats["act"])
+    for (name, a), b in zip(whole.state_dict().items(), resumed.state_dict().values(), strict=True):
+        assert torch.allclose(a, b, atol=1e-6), name
+    untouched = dagger.load_checkpoint(start).state_dict()
+    assert not all(torch.equal(a, untouched[k]) for k, a in resumed.state_dict().items())
+    progress.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="unreadable training progress"):
+        dagger.train_round(dagger.load_checkpoint(start), cache, cfg, 1, progress)
 
 
 def test_a_crop_frame_start_keeps_its_box_frame_through_a_checkpoint(tmp_path):

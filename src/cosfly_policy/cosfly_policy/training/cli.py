@@ -2,7 +2,8 @@
 
 Stages: ``data`` (expert rollouts on the train split -> frames, records, JSONL samples,
 statistics), ``cpt``, ``sft-warmup``, ``sft-natural``, ``sft-hard``, ``cot``, and ``all``
-(every stage in order, the one documented command behind the shipped default).
+(every stage in order: the paper's recipe, the first step of ``cosfly-train ship``, the one
+resumable command behind the shipped default; ``training/ship.py``).
 
 Each stage has one dataclass config (stages.py); a YAML file (``--config``) and
 ``--set key=value`` override it, in that order. For ``all`` the YAML may hold a
@@ -166,7 +167,8 @@ def make_parser() -> argparse.ArgumentParser:
         + ", all; baseline: "
         + ", ".join(BASELINE_STAGES)
         + " (from the cpt checkpoint). Show a stage's config "
-        "with `cosfly-train STAGE --print-config`.",
+        "with `cosfly-train STAGE --print-config`. Also: `cosfly-train ship` (the whole chain "
+        "behind the shipped default, resumable), `dagger`, `rl` (each with --help).",
     )
     parser.add_argument(
         "command", choices=["data", *STAGES, "all", *BASELINE_STAGES], help="what to run"
@@ -199,6 +201,10 @@ def main(argv: list[str] | None = None) -> int:
         from cosfly_policy.training.dagger import main as dagger_main
 
         return dagger_main(argv[1:])
+    if argv[:1] == ["ship"]:  # the chain behind the shipped default (training/ship.py)
+        from cosfly_policy.training.ship import main as ship_main
+
+        return ship_main(argv[1:])
     args = make_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     import torch

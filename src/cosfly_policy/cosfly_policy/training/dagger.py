@@ -15,8 +15,9 @@ every weight that fits is kept, the new state columns start at zero, and the act
 expert's output layer is zeroed so that the policy starts exactly as its prior.
 
 Resumable: each finished round writes ``round-R/done.json`` and the checkpoint it
-trained; a rerun skips finished rounds and episode shards that are already on disk, and
-refuses a different config (``dagger_config.json``).
+trained; a rerun skips finished rounds and episode shards that are already on disk,
+continues a round's (or a retrain's) training from its last ``train-progress.pt`` (every
+250 steps), and refuses a different config (``dagger_config.json``).
 
     cosfly-train dagger --out runs/dagger --rounds 3 --export PATH
 """
@@ -363,15 +364,99 @@ def collect_episode(args: tuple) -> tuple[str, int, int]:
     return spec.episode_id, len(samples), run.holds
 
 
-def train_round(model: CosFlyVLA, cache: SampleCache, cfg: DaggerConfig, r: int) -> dict:
+def train_round(
+    model: CosFlyVLA, cache: SampleCache, cfg: DaggerConfig, r: int, progress: Path | None = None
+) -> dict:
+    """``cfg.steps_per_round`` steps on the cache. With ``progress``, the weights, optimizer
+    and sampler state go there every ``SAVE_EVERY`` steps, and a rerun continues from them
+    (the same steps as an uninterrupted run); the file is removed when the round ends."""
     owner = model.config if isinstance(model, CosFlyVLA) else model.config.vla  # token head
     weights = owner.loss
     if cfg.action_loss_only:
         owner.loss = replace(weights, box=0.0, vis=0.0)
     try:
-        return _train_steps(model, cache, cfg, r)
+        return _train_steps(model, cache, cfg, r, progress)
     finally:
         owner.loss = weights
+
+
+SAVE_EVERY = 250
+
+
+def _train_steps(
+    model: CosFlyVLA, cache: SampleCache, cfg: DaggerConfig, r: int, progress: Path | None
+) -> dict:
+    gen = torch.Generator().manual_seed(cfg.seed * 1000 + r)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    first, losses, spent = 0, [], 0.0
+    if progress is not None and progress.exists():
+        first, losses, spent = _resume_steps(progress, model, opt, gen, cfg, r, len(cache))
+        log.info("round %d: resuming at step %d/%d from %s", r, first, cfg.steps_per_round,
+                 progress)  # fmt: skip
+    model.train()
+    t0, trained = time.monotonic(), 0  # this process's share, for samples/s
+    for step in range(first, cfg.steps_per_round):
+        lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps_per_round))
+        for group in opt.param_groups:
+            group["lr"] = lr
+        rows = torch.randint(len(cache), (cfg.batch_size,), generator=gen).tolist()
+        inputs, targets = cache.batch(rows)
+        targets.chunk = targets.chunk * cfg.label_scale
+        out = model(inputs, targets, generator=gen)
+        if not torch.isfinite(out.total):
+            log.warning("round %d step %d: non-finite loss, batch skipped", r, step)
+            continue
+        opt.zero_grad(set_to_none=True)
+        out.total.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        losses, trained = [*losses[-49:], out.as_floats()], trained + 1
+        if (step + 1) % 50 == 0:
+            last = {k: np.mean([x[k] for x in losses]) for k in losses[-1]}
+            rate = trained * cfg.batch_size / (time.monotonic() - t0)
+            log.info("round %d step %d/%d act %.4f box %.4f vis %.4f (%.1f samples/s)",
+                     r, step + 1, cfg.steps_per_round, last["act"], last["box"], last["vis"],
+                     rate)  # fmt: skip
+        last_step = step + 1 == cfg.steps_per_round
+        if progress is not None and (step + 1) % SAVE_EVERY == 0 and not last_step:
+            _save_steps(progress, model, opt, gen, cfg, r, len(cache), step + 1, losses,
+                        spent + time.monotonic() - t0)  # fmt: skip
+    model.eval()
+    if progress is not None:
+        progress.unlink(missing_ok=True)
+    tail = losses or [{"act": float("nan"), "box": float("nan"), "vis": float("nan")}]
+    own_s = time.monotonic() - t0
+    return {k: float(np.mean([x[k] for x in tail])) for k in ("act", "box", "vis")} | {
+        "train_s": round(spent + own_s, 1),
+        "samples_per_s": round(trained * cfg.batch_size / own_s, 2) if own_s > 0 else 0.0,
+    }
+
+
+def _progress_key(cfg: DaggerConfig, r: int, samples: int) -> str:
+    return json.dumps({**asdict(cfg), "round": r, "samples": samples}, sort_keys=True)
+
+
+def _save_steps(path, model, opt, gen, cfg, r, samples, step, losses, elapsed) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"key": _progress_key(cfg, r, samples), "step": step, "elapsed": elapsed,
+                "losses": losses, "model": model.state_dict(), "opt": opt.state_dict(),
+                "gen": gen.get_state()}, tmp)  # fmt: skip
+    tmp.replace(path)  # a kill mid-write leaves the previous file whole
+
+
+def _resume_steps(path, model, opt, gen, cfg, r, samples) -> tuple[int, list, float]:
+    try:
+        saved = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - any unreadable file is named, not half-used
+        raise ValueError(f"{path}: unreadable training progress ({err}); delete it to restart "
+                         "the round") from None  # fmt: skip
+    if saved.get("key") != _progress_key(cfg, r, samples):
+        raise ValueError(f"{path}: saved by a different config or cache (round {r}, {samples} "
+                         "samples); delete it to restart the round")  # fmt: skip
+    model.load_state_dict(saved["model"])
+    opt.load_state_dict(saved["opt"])
+    gen.set_state(saved["gen"])
+    return int(saved["step"]), list(saved["losses"]), float(saved["elapsed"])
 
 
 def token_head_over(model: CosFlyVLA):
@@ -411,41 +496,6 @@ def continue_token_head(cfg: DaggerConfig):
         raise ValueError(f"{cfg.init_from}: its processing differs from this retrain's "
                          f"({model.config.vla.processing} vs {wanted})")  # fmt: skip
     return model
-
-
-def _train_steps(model: CosFlyVLA, cache: SampleCache, cfg: DaggerConfig, r: int) -> dict:
-    gen = torch.Generator().manual_seed(cfg.seed * 1000 + r)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    model.train()
-    losses, t0 = [], time.monotonic()
-    for step in range(cfg.steps_per_round):
-        lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps_per_round))
-        for group in opt.param_groups:
-            group["lr"] = lr
-        rows = torch.randint(len(cache), (cfg.batch_size,), generator=gen).tolist()
-        inputs, targets = cache.batch(rows)
-        targets.chunk = targets.chunk * cfg.label_scale
-        out = model(inputs, targets, generator=gen)
-        if not torch.isfinite(out.total):
-            log.warning("round %d step %d: non-finite loss, batch skipped", r, step)
-            continue
-        opt.zero_grad(set_to_none=True)
-        out.total.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
-        losses.append(out.as_floats())
-        if (step + 1) % 50 == 0:
-            last = {k: np.mean([x[k] for x in losses[-50:]]) for k in losses[-1]}
-            rate = (step + 1) * cfg.batch_size / (time.monotonic() - t0)
-            log.info("round %d step %d/%d act %.4f box %.4f vis %.4f (%.1f samples/s)",
-                     r, step + 1, cfg.steps_per_round, last["act"], last["box"], last["vis"],
-                     rate)  # fmt: skip
-    model.eval()
-    tail = losses[-50:] or [{"act": float("nan"), "box": float("nan"), "vis": float("nan")}]
-    return {k: float(np.mean([x[k] for x in tail])) for k in ("act", "box", "vis")} | {
-        "train_s": round(time.monotonic() - t0, 1),
-        "samples_per_s": round(len(losses) * cfg.batch_size / (time.monotonic() - t0), 2),
-    }
 
 
 def run(cfg: DaggerConfig, out: Path) -> Path:
@@ -505,7 +555,7 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
         cache = SampleCache(out)
         log.info("round %d: training on %d cached samples", r, len(cache))
         model = load_checkpoint(ckpt)
-        stats = train_round(model, cache, cfg, r)
+        stats = train_round(model, cache, cfg, r, rdir / "train-progress.pt")
         save_checkpoint(model, rdir / "checkpoint", round_metadata(f"dagger-{r}", cfg, stats))
         ckpt = rdir / "checkpoint"
         done.write_text(json.dumps({"round": r, "beta": beta, "samples": len(cache),
@@ -551,7 +601,7 @@ def retrain(cfg: DaggerConfig, cache_dir: Path | list[Path], out: Path) -> Path:
     budget = DaggerConfig(**{**asdict(cfg), "steps_per_round": cfg.rounds * cfg.steps_per_round})
     log.info("retrain: %d steps on %d cached decisions of %s", budget.steps_per_round,
              len(cache), cache_dir)  # fmt: skip
-    stats = train_round(model, cache, budget, 0)
+    stats = train_round(model, cache, budget, 0, out / "train-progress.pt")
     _, save = checkpoint_io(cfg.head)
     labelled = replace(cfg, teacher=cache_teachers(caches) or cfg.teacher)
     save(model, ckpt, round_metadata("dagger-retrain", labelled, stats))

@@ -1,0 +1,103 @@
+"""``cosfly-train ship``: the chain's steps parse with the real CLIs, chain into each other,
+resume where they stopped, and export the last step's checkpoint."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from cosfly_policy.training.ship import CHECKPOINT_FILES, run_chain, ship_steps
+
+DEFAULT = (
+    Path(__file__).resolve().parents[2] / "src/cosfly_policy/cosfly_policy/checkpoints/default"
+)
+
+
+def finish(step) -> None:
+    """Leave what a finished step leaves: a checkpoint folder (the shipped one's files)."""
+    step.output.mkdir(parents=True, exist_ok=True)
+    for name in CHECKPOINT_FILES:
+        shutil.copy2(DEFAULT / name, step.output / name)
+
+
+def test_steps_parse_with_the_real_clis_and_chain_into_each_other(tmp_path):
+    from cosfly_policy.training.cli import make_parser
+    from cosfly_policy.training.dagger import build_parser
+
+    steps = ship_steps(tmp_path / "ship", tmp_path / "data", workers=2)
+    assert [s.name for s in steps] == ["sft", "v6", "rounds", "fit"]
+    sft = make_parser().parse_args(list(steps[0].argv))
+    assert sft.command == "all" and Path(sft.export) == steps[0].output
+    parsed = [vars(build_parser().parse_args(list(s.argv[1:]))) for s in steps[1:]]
+    for previous, step, args in zip(steps[:-1], steps[1:], parsed, strict=True):
+        assert step.argv[0] == "dagger"
+        assert Path(args["init_from"]) == previous.output  # each starts where the last ended
+    v6, rounds, fit = parsed
+    assert v6["teacher"] == "expert" and v6["serve_residual_scale"] == 0.0
+    assert rounds["teacher"] == "correction" and rounds["view"] == "160x90"
+    assert rounds["rounds"] * rounds["episodes_per_round"] == 240
+    assert Path(fit["cache_from"]) == Path(rounds["out"]) and fit["steps_per_round"] == 3000
+    assert fit["serve_residual_scale"] == 0.5 and Path(fit["export"]) == steps[-1].output
+    assert fit["label_scale"] == rounds["label_scale"] == 4.0
+
+
+def test_a_rerun_skips_finished_steps_and_resumes_the_first_unfinished(tmp_path):
+    steps = ship_steps(tmp_path / "ship", tmp_path / "data")
+    finish(steps[0])
+    finish(steps[1])
+    ran = []
+
+    def fails_then_works(argv):
+        ran.append(argv)
+        if len(ran) == 1:
+            return 3  # a step stops (killed, out of disk): the chain stops with its code
+        finish(next(s for s in steps if list(s.argv) == argv))
+        return 0
+
+    record = tmp_path / "ship" / "ship.json"
+    code, _ = run_chain(steps, fails_then_works, record)
+    assert code == 3 and ran == [list(steps[2].argv)]
+    assert not steps[3].done()
+    code, timings = run_chain(steps, fails_then_works, record)
+    assert code == 0 and ran[1:] == [list(steps[2].argv), list(steps[3].argv)]
+    assert set(timings) == {"rounds", "fit"}  # the finished steps did not run again
+    assert json.loads(record.read_text()) == timings
+
+
+def test_a_step_that_exits_0_without_its_checkpoint_is_a_failure(tmp_path):
+    steps = ship_steps(tmp_path / "ship", tmp_path / "data")
+    code, _ = run_chain(steps[:1], lambda argv: 0, tmp_path / "ship.json")
+    assert code == 1
+
+
+def test_the_command_exports_the_finished_chain_and_dry_run_lists_what_is_left(tmp_path):
+    out = tmp_path / "ship"
+    steps = ship_steps(out, Path("data"))
+    for step in steps[:2]:
+        finish(step)
+    cli = [sys.executable, "-m", "cosfly_policy.training.cli", "ship", "--out", str(out)]
+    listing = subprocess.run([*cli, "--dry-run"], capture_output=True, text=True, check=True)
+    commands = [line for line in listing.stdout.splitlines() if line.startswith("cosfly-train")]
+    assert commands == [steps[2].command(), steps[3].command()]
+    for step in steps[2:]:
+        finish(step)
+    dest = tmp_path / "exported"
+    done = subprocess.run([*cli, "--export", str(dest)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    for name in CHECKPOINT_FILES:
+        assert (dest / name).read_bytes() == (DEFAULT / name).read_bytes()
+    bad = subprocess.run([*cli, "--workers", "0"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "--workers" in bad.stderr
+
+
+def test_help_names_the_steps():
+    shown = subprocess.run(
+        [sys.executable, "-m", "cosfly_policy.training.cli", "ship", "--help"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    assert all(name in shown for name in ("sft", "v6", "rounds", "fit", "--export"))
