@@ -42,7 +42,15 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("rows", nargs="+", help="LABEL=FILE[,FILE...]")
     p.add_argument("--out", help="write the markdown here too")
+    p.add_argument("--ids-from", default="",
+                   help="FILE[,FILE...]: keep only the episodes these result files hold "
+                   "(e.g. a 24-episode ablation subset of a row's 48)")  # fmt: skip
     args = p.parse_args(argv)
+    keep = {
+        r.episode_id
+        for f in args.ids_from.split(",") if f
+        for r in load_results(json.loads(Path(f).read_text()))
+    }
     header = ["Method", "n"]
     for split in SPLITS:
         header += [f"{name} {split.split('-')[0]}" for _, name, _ in METRICS]
@@ -52,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         label, _, files = spec.partition("=")
         results = [
             r for f in files.split(",") for r in load_results(json.loads(Path(f).read_text()))
+            if not keep or r.episode_id in keep
         ]
         by = {s: [r for r in results if r.suite == s] for s in SPLITS}
         cells = [label, "/".join(str(sum(r.valid for r in by[s])) for s in SPLITS)]
