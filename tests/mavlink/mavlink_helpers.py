@@ -45,7 +45,7 @@ def fly_to_rest(
     # pytest shows a failing test's stdout: say where the vehicle ended up and why
     print(
         f"not at rest at {goal} within {tol} m after {timeout} s: bridge pose {bridge.pose()}, "
-        f"target {bridge.target()}, vehicle at {emulator.position_enu()} moving "
-        f"{emulator.state.vel} toward {emulator.state.target}; {bridge.status()}"
+        f"target {bridge.target()}, vehicle at {emulator.position_enu()} (ENU) moving "
+        f"{emulator.state.vel} toward {emulator.state.target} (NED); {bridge.status()}"
     )
     return False

@@ -155,7 +155,9 @@ def test_non_finite_deltas_refused_and_big_ones_limited(autopilot, flying):
 def test_bad_input_from_the_vehicle_is_dropped(autopilot, flying):
     """Garbage bytes, malformed frames, NaN telemetry, out-of-order and stale positions:
     counted and dropped, the bridge keeps flying, and no target comes from a bad pose."""
-    emulator, bridge = flying(autopilot, takeoff_alt=4.0, pose_timeout_s=0.3)
+    # This test is about the data, not the link: a stalled test machine (1 Hz heartbeats)
+    # must not end it in a link loss, which re-engages holding wherever the vehicle is.
+    emulator, bridge = flying(autopilot, takeoff_alt=4.0, pose_timeout_s=0.3, link_timeout_s=5.0)
     for seed in range(5):
         emulator.inject_garbage(300, seed=seed)
         emulator.inject_malformed()
@@ -186,6 +188,7 @@ def test_bad_input_from_the_vehicle_is_dropped(autopilot, flying):
     assert decision.target.y == pytest.approx(truth[1], abs=0.3)
     target = decision.target
     assert fly_to_rest(bridge, emulator, (target.x, target.y, target.z), tol=0.1)
+    assert bridge.status().counters["link_losses"] == 0
 
     # a position stream that stops: the pose goes stale and no new target is computed
     emulator.freeze_positions = True

@@ -217,7 +217,7 @@ def test_a_killed_round_resumes_its_training_where_it_stopped(short_suite, tmp_p
     cfg = replace(flights, steps_per_round=5)
     start = out / "round-init"
     whole = dagger.load_checkpoint(start)
-    dagger.train_round(whole, cache, cfg, 1)
+    whole_stats = dagger.train_round(whole, cache, cfg, 1)
 
     monkeypatch.setattr(dagger, "SAVE_EVERY", 2)
     progress = tmp_path / "train-progress.pt"
@@ -239,7 +239,8 @@ def test_a_killed_round_resumes_its_training_where_it_stopped(short_suite, tmp_p
         dagger.train_round(dagger.load_checkpoint(start), cache, replace(cfg, lr=1e-3), 1, progress)
     resumed = dagger.load_checkpoint(start)
     stats = dagger.train_round(resumed, cache, cfg, 1, progress)
-    assert not progress.exists() and np.isfinite(stats["act"])
+    for key in ("act", "box", "vis"):  # the loss tail came back with the weights
+        assert stats[key] == pytest.approx(whole_stats[key], rel=1e-5)
     for (name, a), b in zip(whole.state_dict().items(), resumed.state_dict().values(), strict=True):
         assert torch.allclose(a, b, atol=1e-6), name
     untouched = dagger.load_checkpoint(start).state_dict()

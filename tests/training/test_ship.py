@@ -21,6 +21,8 @@ def finish(step) -> None:
     step.output.mkdir(parents=True, exist_ok=True)
     for name in CHECKPOINT_FILES:
         shutil.copy2(DEFAULT / name, step.output / name)
+    if step.marker is not None:
+        step.marker.write_text("{}")
 
 
 def test_steps_parse_with_the_real_clis_and_chain_into_each_other(tmp_path):

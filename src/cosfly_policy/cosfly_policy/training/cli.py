@@ -21,7 +21,6 @@ import dataclasses
 import json
 import logging
 import os
-import shutil
 import sys
 from pathlib import Path
 from typing import Any
@@ -235,11 +234,10 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 last = run_training(stage, cfg, progress)
         if args.export and last is not None:
-            dest = Path(args.export)
-            dest.mkdir(parents=True, exist_ok=True)
-            for name in ("model.safetensors", "config.json"):
-                shutil.copy2(last / name, dest / name)
-            log.info("exported %s -> %s", last, dest)
+            from cosfly_policy.training.ship import copy_checkpoint
+
+            copy_checkpoint(last, Path(args.export))
+            log.info("exported %s -> %s", last, args.export)
     except (ConfigMismatch, DataError, CheckpointError, ValueError) as exc:
         log.error("%s", exc)
         print(f"cosfly-train: error: {exc}", file=sys.stderr)

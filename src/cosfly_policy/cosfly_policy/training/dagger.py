@@ -369,7 +369,8 @@ def train_round(
 ) -> dict:
     """``cfg.steps_per_round`` steps on the cache. With ``progress``, the weights, optimizer
     and sampler state go there every ``SAVE_EVERY`` steps, and a rerun continues from them
-    (the same steps as an uninterrupted run); the file is removed when the round ends."""
+    (the same steps as an uninterrupted run); the caller removes it once the round's
+    checkpoint is saved."""
     owner = model.config if isinstance(model, CosFlyVLA) else model.config.vla  # token head
     weights = owner.loss
     if cfg.action_loss_only:
@@ -422,8 +423,6 @@ def _train_steps(
             _save_steps(progress, model, opt, gen, cfg, r, len(cache), step + 1, losses,
                         spent + time.monotonic() - t0)  # fmt: skip
     model.eval()
-    if progress is not None:
-        progress.unlink(missing_ok=True)
     tail = losses or [{"act": float("nan"), "box": float("nan"), "vis": float("nan")}]
     own_s = time.monotonic() - t0
     return {k: float(np.mean([x[k] for x in tail])) for k in ("act", "box", "vis")} | {
@@ -433,7 +432,9 @@ def _train_steps(
 
 
 def _progress_key(cfg: DaggerConfig, r: int, samples: int) -> str:
-    return json.dumps({**asdict(cfg), "round": r, "samples": samples}, sort_keys=True)
+    # the worker count changes no result, so a resume may use another
+    fields = {k: v for k, v in asdict(cfg).items() if k != "workers"}
+    return json.dumps({**fields, "round": r, "samples": samples}, sort_keys=True)
 
 
 def _save_steps(path, model, opt, gen, cfg, r, samples, step, losses, elapsed) -> None:
@@ -513,11 +514,12 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
         raise ValueError(f"head {cfg.head}: a retrain on cached decisions only (--cache-from)")
     out.mkdir(parents=True, exist_ok=True)
     stored = out / "dagger_config.json"
-    # Fields added since a run started take their defaults, which keep the old behaviour.
+    # Fields added since a run started take their defaults, which keep the old behaviour;
+    # the worker count may differ (it changes no result).
     started = (
         {**asdict(DaggerConfig()), **json.loads(stored.read_text())} if stored.exists() else None
     )
-    if started is not None and started != asdict(cfg):
+    if started is not None and {**started, "workers": cfg.workers} != asdict(cfg):
         raise ValueError(f"{stored}: a resume with a different config (delete {out} or match it)")
     prior_config = cfg.prior_config()
     stored.write_text(json.dumps(asdict(cfg), indent=1))
@@ -555,8 +557,10 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
         cache = SampleCache(out)
         log.info("round %d: training on %d cached samples", r, len(cache))
         model = load_checkpoint(ckpt)
-        stats = train_round(model, cache, cfg, r, rdir / "train-progress.pt")
+        progress = rdir / "train-progress.pt"
+        stats = train_round(model, cache, cfg, r, progress)
         save_checkpoint(model, rdir / "checkpoint", round_metadata(f"dagger-{r}", cfg, stats))
+        progress.unlink(missing_ok=True)
         ckpt = rdir / "checkpoint"
         done.write_text(json.dumps({"round": r, "beta": beta, "samples": len(cache),
                                     "collect_s": round(collect_s, 1), **stats}, indent=1))  # fmt: skip
@@ -601,10 +605,12 @@ def retrain(cfg: DaggerConfig, cache_dir: Path | list[Path], out: Path) -> Path:
     budget = DaggerConfig(**{**asdict(cfg), "steps_per_round": cfg.rounds * cfg.steps_per_round})
     log.info("retrain: %d steps on %d cached decisions of %s", budget.steps_per_round,
              len(cache), cache_dir)  # fmt: skip
-    stats = train_round(model, cache, budget, 0, out / "train-progress.pt")
+    progress = out / "train-progress.pt"
+    stats = train_round(model, cache, budget, 0, progress)
     _, save = checkpoint_io(cfg.head)
     labelled = replace(cfg, teacher=cache_teachers(caches) or cfg.teacher)
     save(model, ckpt, round_metadata("dagger-retrain", labelled, stats))
+    progress.unlink(missing_ok=True)
     (out / "retrain.json").write_text(json.dumps({"cache": [str(c) for c in caches],
                                                   **asdict(labelled), **stats}, indent=1))  # fmt: skip
     return ckpt

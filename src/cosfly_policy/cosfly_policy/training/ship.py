@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shlex
 import shutil
 import sys
 import time
@@ -38,100 +39,80 @@ class Step:
     what: str
     argv: tuple[str, ...]  # cosfly-train's arguments
     output: Path  # the checkpoint folder the step leaves when it is finished
+    marker: Path | None = None  # a file written after the output, where the step has one
 
     def done(self) -> bool:
-        return all((self.output / name).exists() for name in CHECKPOINT_FILES)
+        written = all((self.output / name).exists() for name in CHECKPOINT_FILES)
+        return written and (self.marker is None or self.marker.exists())
 
     def command(self) -> str:
-        return " ".join(("cosfly-train", *self.argv))
+        return shlex.join(("cosfly-train", *self.argv))
+
+
+def _argv(template: str, **paths: Path | str | int) -> tuple[str, ...]:
+    """A command line written out once, its paths quoted in (they may hold spaces)."""
+    return tuple(shlex.split(template.format(**{k: shlex.quote(str(v)) for k, v in paths.items()})))
 
 
 def ship_steps(out: Path, data: Path, workers: int = 2) -> list[Step]:
     """The chain under run folder ``out``; each step starts from the previous one's output."""
-    sft, v6 = out / "sft-v1", out / "v6"
-    rounds, fit = out / "dagger-v8", out / "dagger-v8-fit"
-    learned = ("--label-scale", "4", "--action-loss-only", "true")
+    sft, v6, rounds = out / "sft-v1", out / "v6", out / "dagger-v8"
+    last_round = rounds / "round-2"
+    learned = "--label-scale 4 --action-loss-only true"
     return [
         Step(
             "sft",
             "the paper's recipe: data, CPT, SFT x3, CoT",
-            ("all", "--data", str(data), "--out", str(out / "train"), "--export", str(sft)),
+            _argv(
+                "all --data {data} --out {train} --export {sft}",
+                data=data,
+                train=out / "train",
+                sft=sft,
+            ),
             sft,
-        ),  # fmt: skip
+        ),
         Step(
             "v6",
             "DAgger with the privileged expert over the pursuit prior",
-            (
-                "dagger",
-                "--init-from",
-                str(sft),
-                "--out",
-                str(out / "dagger-v3"),
-                "--rounds",
-                "3",
-                "--episodes-per-round",
-                "20",
-                "--steps-per-round",
-                "600",
-                "--workers",
-                str(workers),
-                "--export",
-                str(v6),
-                "--serve-residual-scale",
-                "0",
+            _argv(
+                "dagger --init-from {sft} --out {run} --rounds 3 --episodes-per-round 20 "
+                "--steps-per-round 600 --workers {workers} --export {v6} "
+                "--serve-residual-scale 0",
+                sft=sft,
+                run=out / "dagger-v3",
+                workers=workers,
+                v6=v6,
             ),
             v6,
-        ),  # fmt: skip
+        ),
         Step(
             "rounds",
             "three rounds with the correction teacher on the model view",
-            (
-                "dagger",
-                "--init-from",
-                str(v6),
-                "--teacher",
-                "correction",
-                *learned,
-                "--suite",
-                "train,train-mixed",
-                "--rounds",
-                "3",
-                "--episodes-per-round",
-                "80",
-                "--steps-per-round",
-                "800",
-                "--view",
-                "160x90",
-                "--workers",
-                str(workers),
-                "--out",
-                str(rounds),
+            _argv(
+                "dagger --init-from {v6} --teacher correction " + learned + " --suite "
+                "train,train-mixed --rounds 3 --episodes-per-round 80 --steps-per-round 800 "
+                "--view 160x90 --workers {workers} --out {run}",
+                v6=v6,
+                workers=workers,
+                run=rounds,
             ),
-            rounds / "round-2" / "checkpoint",
-        ),  # fmt: skip
+            last_round / "checkpoint",
+            last_round / "done.json",
+        ),
         Step(
             "fit",
             "3,000 steps on the whole cache, served at half the residual",
-            (
-                "dagger",
-                "--init-from",
-                str(rounds / "round-2" / "checkpoint"),
-                "--cache-from",
-                str(rounds),
-                "--out",
-                str(fit),
-                "--rounds",
-                "1",
-                "--steps-per-round",
-                "3000",
-                *learned,
-                "--export",
-                str(out / "default"),
-                "--serve-residual-scale",
-                "0.5",
+            _argv(
+                "dagger --init-from {init} --cache-from {cache} --out {run} --rounds 1 "
+                "--steps-per-round 3000 " + learned + " --export {default} "
+                "--serve-residual-scale 0.5",
+                init=last_round / "checkpoint",
+                cache=rounds,
+                run=out / "dagger-v8-fit",
+                default=out / "default",
             ),
             out / "default",
-        ),  # fmt: skip
+        ),
     ]
 
 
@@ -145,17 +126,29 @@ def run_chain(
             log.info("[%d/%d] %s: done (%s)", i, len(steps), step.name, step.output)
             continue
         log.info("[%d/%d] %s: %s\n  %s", i, len(steps), step.name, step.what, step.command())
-        start = time.monotonic()
-        code = run_step(list(step.argv))
-        elapsed = time.monotonic() - start
-        entry = timings.setdefault(step.name, {"command": step.command(), "wall_s": 0.0})
-        entry["wall_s"] = round(entry["wall_s"] + elapsed, 1)  # summed over resumes
-        record.write_text(json.dumps(timings, indent=1))
+        start, code = time.monotonic(), 1
+        try:
+            code = run_step(list(step.argv))
+        finally:  # a stopped step's time counts too (KeyboardInterrupt, SystemExit, errors)
+            elapsed = time.monotonic() - start
+            entry = timings.setdefault(step.name, {"command": step.command(), "wall_s": 0.0})
+            entry["wall_s"] = round(entry["wall_s"] + elapsed, 1)  # summed over resumes
+            record.write_text(json.dumps(timings, indent=1))
         if code != 0 or not step.done():
             log.error("%s failed (exit %s); rerun `cosfly-train ship` to resume", step.name, code)
             return code or 1, timings
         log.info("%s: finished in %.1f min", step.name, elapsed / 60)
     return 0, timings
+
+
+def copy_checkpoint(source: Path, dest: Path) -> None:
+    """Copy a checkpoint's files so that a reader (or a stop) never sees half of one:
+    each file goes to a temporary name first, the weights before the config."""
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in CHECKPOINT_FILES:
+        tmp = dest / f".{name}.tmp"
+        shutil.copy2(source / name, tmp)
+        tmp.replace(dest / name)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -170,7 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--data", default="data", help="expert-rollout data folder (default: %(default)s)"
     )
-    p.add_argument("--workers", type=int, default=2, help="rollout workers (default: %(default)s)")
+    p.add_argument("--workers", type=int, default=2,
+                   help="rollout workers of the DAgger steps (default: %(default)s)")  # fmt: skip
     p.add_argument("--export", help="copy the final checkpoint here (e.g. checkpoints/default)")
     p.add_argument("--dry-run", action="store_true", help="print the steps still to run and exit")
     return p
@@ -200,11 +194,8 @@ def main(argv: list[str] | None = None) -> int:
     log.info("chain finished: %s (%.1f min of steps run by this folder's ship)", steps[-1].output,
              total / 60)  # fmt: skip
     if args.export:
-        dest = Path(args.export)
-        dest.mkdir(parents=True, exist_ok=True)
-        for name in CHECKPOINT_FILES:
-            shutil.copy2(steps[-1].output / name, dest / name)
-        log.info("exported %s -> %s", steps[-1].output, dest)
+        copy_checkpoint(steps[-1].output, Path(args.export))
+        log.info("exported %s -> %s", steps[-1].output, args.export)
     print(f"final checkpoint: {args.export or steps[-1].output}")
     return 0
 
