@@ -39,6 +39,11 @@ def test_steps_parse_with_the_real_clis_and_chain_into_each_other(tmp_path):
         assert Path(args["init_from"]) == previous.output  # each starts where the last ended
     v6, rounds, fit = parsed
     assert v6["teacher"] == "expert" and v6["serve_residual_scale"] == 0.0
+    # checkpoints/v6 holds round 1's weights (its metadata: stage dagger-1): two rounds
+    from cosfly_policy.models.cosfly_vla.checkpoint import read_checkpoint_doc
+
+    shipped_v6 = read_checkpoint_doc(DEFAULT.parent / "v6")[1]["metadata"]["stage"]
+    assert shipped_v6 == f"dagger-{v6['rounds'] - 1}"
     assert rounds["teacher"] == "correction" and rounds["view"] == "160x90"
     assert rounds["rounds"] * rounds["episodes_per_round"] == 240
     assert Path(fit["cache_from"]) == Path(rounds["out"]) and fit["steps_per_round"] == 3000

@@ -75,7 +75,7 @@ def ship_steps(out: Path, data: Path, workers: int = 2) -> list[Step]:
             "v6",
             "DAgger with the privileged expert over the pursuit prior",
             _argv(
-                "dagger --init-from {sft} --out {run} --rounds 3 --episodes-per-round 20 "
+                "dagger --init-from {sft} --out {run} --rounds 2 --episodes-per-round 20 "
                 "--steps-per-round 600 --workers {workers} --export {v6} "
                 "--serve-residual-scale 0",
                 sft=sft,
