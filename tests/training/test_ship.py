@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from cosfly_policy.training.ship import CHECKPOINT_FILES, run_chain, ship_steps
 
 DEFAULT = (
@@ -44,6 +45,15 @@ def test_steps_parse_with_the_real_clis_and_chain_into_each_other(tmp_path):
 
     shipped_v6 = read_checkpoint_doc(DEFAULT.parent / "v6")[1]["metadata"]["stage"]
     assert shipped_v6 == f"dagger-{v6['rounds'] - 1}"
+    # ... trained over v3's prior: the paper's stand-off on the camera axis, no open streets
+    from cosfly_policy.training.dagger import DaggerConfig
+    from cosfly_sim.camera import DEFAULT_CAMERA
+    from cosfly_sim.limits import STANDOFF_M
+
+    v3_prior = DaggerConfig(prior_overrides=v6["prior_overrides"]).prior_config()
+    assert v3_prior.standoff_m == STANDOFF_M and not v3_prior.open_streets
+    assert v3_prior.view_elevation == pytest.approx(DEFAULT_CAMERA.pitch)
+    assert rounds["prior_overrides"] == ""  # the rounds fly the shipped prior
     assert rounds["teacher"] == "correction" and rounds["view"] == "160x90"
     assert rounds["rounds"] * rounds["episodes_per_round"] == 240
     assert Path(fit["cache_from"]) == Path(rounds["out"]) and fit["steps_per_round"] == 3000

@@ -6,8 +6,8 @@ checkpoint, DAgger from its last finished round), so rerunning ``ship`` after a 
 what is finished and resumes the step that was running:
 
 1. ``sft``: the paper's recipe (``cosfly-train all``: data, CPT, three SFT stages, CoT);
-2. ``v6``: DAgger with the privileged expert over the trail-pursuit prior, exported served
-   at residual 0 (the prior alone; the shipped ``checkpoints/v6``);
+2. ``v6``: two DAgger rounds with the privileged expert over the trail-pursuit prior at v3's
+   geometry (28 m), exported served at residual 0 (the weights of ``checkpoints/v6``);
 3. ``rounds``: three rounds with the correction teacher on the model view, 5x the decisions;
 4. ``fit``: 3,000 more steps on the whole cache, exported served at half its residual.
 
@@ -31,6 +31,9 @@ from pathlib import Path
 log = logging.getLogger("cosfly-train.ship")
 
 CHECKPOINT_FILES = ("model.safetensors", "config.json")
+# The prior v3 trained against (the paper's 28 m stand-off on the camera's 25 degree axis,
+# no open streets): checkpoints/v6 holds those weights, served over the later 14 m prior.
+V3_PRIOR = "standoff_m=28,view_elevation=0.4363323129985824,open_streets=false"
 
 
 @dataclass(frozen=True)
@@ -76,8 +79,8 @@ def ship_steps(out: Path, data: Path, workers: int = 2) -> list[Step]:
             "DAgger with the privileged expert over the pursuit prior",
             _argv(
                 "dagger --init-from {sft} --out {run} --rounds 2 --episodes-per-round 20 "
-                "--steps-per-round 600 --workers {workers} --export {v6} "
-                "--serve-residual-scale 0",
+                "--steps-per-round 600 --prior-overrides " + V3_PRIOR + " --workers {workers} "
+                "--export {v6} --serve-residual-scale 0",
                 sft=sft,
                 run=out / "dagger-v3",
                 workers=workers,
