@@ -76,7 +76,7 @@ def ship_steps(out: Path, data: Path, workers: int = 2) -> list[Step]:
         ),
         Step(
             "v6",
-            "DAgger with the privileged expert over the pursuit prior",
+            "two DAgger rounds with the privileged expert over v3's 28 m pursuit prior",
             _argv(
                 "dagger --init-from {sft} --out {run} --rounds 2 --episodes-per-round 20 "
                 "--steps-per-round 600 --prior-overrides " + V3_PRIOR + " --workers {workers} "
