@@ -4,13 +4,13 @@ resume where they stopped, and export the last step's checkpoint."""
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-from cosfly_policy.training.ship import CHECKPOINT_FILES, run_chain, ship_steps
+from cosfly_policy.models.cosfly_vla.checkpoint import CONFIG_FILE, WEIGHTS_FILE, copy_checkpoint
+from cosfly_policy.training.ship import run_chain, ship_steps
 
 DEFAULT = (
     Path(__file__).resolve().parents[2] / "src/cosfly_policy/cosfly_policy/checkpoints/default"
@@ -19,9 +19,7 @@ DEFAULT = (
 
 def finish(step) -> None:
     """Leave what a finished step leaves: a checkpoint folder (the shipped one's files)."""
-    step.output.mkdir(parents=True, exist_ok=True)
-    for name in CHECKPOINT_FILES:
-        shutil.copy2(DEFAULT / name, step.output / name)
+    copy_checkpoint(DEFAULT, step.output)
     if step.marker is not None:
         step.marker.write_text("{}")
 
@@ -104,7 +102,7 @@ def test_the_command_exports_the_finished_chain_and_dry_run_lists_what_is_left(t
     dest = tmp_path / "exported"
     done = subprocess.run([*cli, "--export", str(dest)], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
-    for name in CHECKPOINT_FILES:
+    for name in (WEIGHTS_FILE, CONFIG_FILE):
         assert (dest / name).read_bytes() == (DEFAULT / name).read_bytes()
     bad = subprocess.run([*cli, "--workers", "0"], capture_output=True, text=True)
     assert bad.returncode == 2 and "--workers" in bad.stderr

@@ -93,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     teach = {} if args.teacher is None else {"teacher": args.teacher, "expert_prob": 1.0,
                                               "rng": np.random.default_rng(0)}  # fmt: skip
+    shadow_teacher = args.teacher or "expert"  # who flies a --shadow run
     policy = make(args.policy, args.checkpoint, args.pursuit, args.residual_scale)
     runs, shadow = [], []
     t0 = time.monotonic()
@@ -101,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.shadow:
                 run = runner.fly(policy, spec, expert_prob=1.0, label=True, keep=True,
                                  rng=np.random.default_rng(0),
-                                 teacher=args.teacher or "expert")  # fmt: skip
+                                 teacher=shadow_teacher)  # fmt: skip
                 shadow.extend(first_waypoint_errors(run))
                 run.decisions = []
             else:
@@ -124,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = {"policy": args.policy, "holds": sum(r.holds for r in runs)}
     if shadow:
         err = np.array(shadow)
-        summary["first_de_m"] = {"teacher": args.teacher or "expert",
+        summary["first_de_m"] = {"teacher": shadow_teacher,
                                  "policy": float(err[:, 0].mean()),
                                  "constant_velocity": float(err[:, 1].mean()),
                                  "hold": float(err[:, 2].mean()), "windows": len(err)}  # fmt: skip

@@ -234,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 last = run_training(stage, cfg, progress)
         if args.export and last is not None:
-            from cosfly_policy.training.ship import copy_checkpoint
+            from cosfly_policy.models.cosfly_vla.checkpoint import copy_checkpoint
 
             copy_checkpoint(last, Path(args.export))
             log.info("exported %s -> %s", last, args.export)

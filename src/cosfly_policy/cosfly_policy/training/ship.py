@@ -21,16 +21,16 @@ import argparse
 import json
 import logging
 import shlex
-import shutil
 import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from cosfly_policy.models.cosfly_vla.checkpoint import CONFIG_FILE, WEIGHTS_FILE, copy_checkpoint
+
 log = logging.getLogger("cosfly-train.ship")
 
-CHECKPOINT_FILES = ("model.safetensors", "config.json")
 # The prior v3 trained against (the paper's 28 m stand-off on the camera's 25 degree axis,
 # no open streets): checkpoints/v6 holds those weights, served over the later 14 m prior.
 V3_PRIOR = "standoff_m=28,view_elevation=0.4363323129985824,open_streets=false"
@@ -45,7 +45,7 @@ class Step:
     marker: Path | None = None  # a file written after the output, where the step has one
 
     def done(self) -> bool:
-        written = all((self.output / name).exists() for name in CHECKPOINT_FILES)
+        written = all((self.output / name).exists() for name in (WEIGHTS_FILE, CONFIG_FILE))
         return written and (self.marker is None or self.marker.exists())
 
     def command(self) -> str:
@@ -142,16 +142,6 @@ def run_chain(
             return code or 1, timings
         log.info("%s: finished in %.1f min", step.name, elapsed / 60)
     return 0, timings
-
-
-def copy_checkpoint(source: Path, dest: Path) -> None:
-    """Copy a checkpoint's files so that a reader (or a stop) never sees half of one:
-    each file goes to a temporary name first, the weights before the config."""
-    dest.mkdir(parents=True, exist_ok=True)
-    for name in CHECKPOINT_FILES:
-        tmp = dest / f".{name}.tmp"
-        shutil.copy2(source / name, tmp)
-        tmp.replace(dest / name)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -11,6 +11,7 @@ the weights' names and shapes against the model built from the stored config.
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -73,6 +74,19 @@ def write_checkpoint_dir(
     tmp.write_text(json.dumps(doc, indent=2, sort_keys=True))
     tmp.replace(path / CONFIG_FILE)  # atomic: a reader never sees half a config
     return path
+
+
+def copy_checkpoint(source: str | Path, dest: str | Path) -> Path:
+    """Copy a checkpoint directory's two files so that no reader sees half of one: each goes
+    through a temporary name, the weights first and the config (the one that says it is
+    complete, as in ``write_checkpoint_dir``) last."""
+    source, dest = _directory(source), Path(dest)
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in (WEIGHTS_FILE, CONFIG_FILE):
+        tmp = dest / f".{name}.tmp"
+        shutil.copy2(source / name, tmp)
+        tmp.replace(dest / name)
+    return dest
 
 
 def _directory(path: str | Path) -> Path:
