@@ -18,6 +18,12 @@ STEPS = F // 5 - 1
 def test_lockstep_episodes_through_dds_with_the_expert(launch, ros_node, short_suite):
     collect = Collector(ros_node)
     spec = short_suite.specs[0]
+    # The expert first, and its output matched by this node's reader before the episode
+    # starts: on a loaded machine discovery can take longer than the first decisions, and
+    # a reliable reader that matches late never sees what was published before.
+    expert = launch("cosfly_sim", "expert")
+    wait_for(ros_node, lambda: ros_node.count_publishers("/cosfly/tracker/output") > 0, expert,
+             timeout=60)  # fmt: skip
     bridge = launch(
         "cosfly_sim",
         "bridge",
@@ -27,7 +33,6 @@ def test_lockstep_episodes_through_dds_with_the_expert(launch, ros_node, short_s
             "wait_for_subscribers": 1,
         },
     )
-    expert = launch("cosfly_sim", "expert")
     wait_for(
         ros_node, lambda: sum(s.state != 0 for s in collect.status) == 2, bridge, expert, timeout=90
     )
