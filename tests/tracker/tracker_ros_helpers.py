@@ -48,21 +48,23 @@ class FakeSim:
         self.outputs: list[TrackerOutput] = []
         self.commands: list[WaypointDelta] = []
         self.markers: list[ImageMarker] = []
-        node.create_subscription(
+        self.sub_output = node.create_subscription(
             TrackerOutput, "/cosfly/tracker/output", self.outputs.append, RELIABLE
         )
-        node.create_subscription(
+        self.sub_command = node.create_subscription(
             WaypointDelta, "/cosfly/cmd/waypoint", self.commands.append, RELIABLE
         )
         node.create_subscription(ImageMarker, "/cosfly/viz/boxes", self.markers.append, RELIABLE)
 
     def wait_for_tracker(self, timeout: float = 60.0) -> bool:
-        """Until the tracker's subscriptions and publishers have matched ours."""
+        """Until the tracker's subscriptions and publishers have matched ours, both ways:
+        a reader that matches the tracker's writer late never sees its first outputs."""
         pubs = (self.pub_image, self.pub_pose, self.pub_truth, self.pub_status)
+        subs = (self.sub_output, self.sub_command)
         return self.node.spin_until(
             lambda: (
                 all(p.get_subscription_count() > 0 for p in pubs)
-                and self.node.count_publishers("/cosfly/tracker/output") > 0
+                and all(s.get_publisher_count() > 0 for s in subs)
             ),
             timeout,
         )
