@@ -48,7 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     keep = {
         r.episode_id
-        for f in args.ids_from.split(",") if f
+        for f in args.ids_from.split(",")
+        if f
         for r in load_results(json.loads(Path(f).read_text()))
     }
     header = ["Method", "n"]
@@ -59,7 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     for spec in args.rows:
         label, _, files = spec.partition("=")
         results = [
-            r for f in files.split(",") for r in load_results(json.loads(Path(f).read_text()))
+            r
+            for f in files.split(",")
+            for r in load_results(json.loads(Path(f).read_text()))
             if not keep or r.episode_id in keep
         ]
         by = {s: [r for r in results if r.suite == s] for s in SPLITS}

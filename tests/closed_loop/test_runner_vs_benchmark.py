@@ -113,3 +113,22 @@ def test_the_cli_scores_selects_and_shadows(short_suite, tmp_path, capsys):
     assert taught["policy"] < first["policy"]
     with pytest.raises(SystemExit):
         main(["--suite", str(suite_path), "--policy", "pursuit", "--pursuit", "nope=1"])
+
+
+def test_pursuit_overrides_reach_a_learned_policys_prior():
+    from cosfly_policy.closedloop_cli import make
+    from cosfly_policy.policies.pursuit import PursuitConfig
+
+    shipped = make("cosfly-vla", None)
+    policy = make("cosfly-vla", None, ["standoff_m=20", "open_streets=false"], 0.25)
+    assert policy.residual_scale == 0.25
+    assert policy.prior.config.standoff_m == 20.0 and not policy.prior.config.open_streets
+    # Every other field stays the checkpoint's, not the dataclass default's.
+    untouched = {k: v for k, v in vars(shipped.prior.config).items()
+                 if k not in ("standoff_m", "open_streets")}  # fmt: skip
+    assert {k: vars(policy.prior.config)[k] for k in untouched} == untouched
+    assert isinstance(policy.prior.config, PursuitConfig)
+    with pytest.raises(SystemExit, match="no pursuit prior"):
+        make("servo", None, ["standoff_m=20"])
+    with pytest.raises(SystemExit, match="nope"):
+        make("cosfly-vla", None, ["nope=1"])

@@ -291,3 +291,62 @@ def test_a_round_on_the_model_view_caches_what_the_live_frames_give(short_suite,
     assert 0.0 < float((view_in.frames - live_in.frames).abs().mean()) < 0.05
     with pytest.raises(ValueError, match="view: 100x50"):
         run(DaggerConfig(suite=str(suite_path), view="100x50"), tmp_path / "bad")
+
+
+def test_a_round_flies_the_share_of_the_residual_it_is_given(short_suite, tmp_path):
+    """fly_residual_scale 0 flies the prior alone, whatever the weights answer; 1 flies the
+    residual too. A run's init starts from its prior (a zero residual), so round 1, after
+    round 0's training, is where the scales part."""
+    from cosfly_policy.policies.pursuit import PursuitPolicy
+    from cosfly_policy.runner import ClosedLoopRunner
+    from cosfly_policy.training.dagger import DaggerConfig, run
+    from cosfly_sim.suites import SUITE_VERSION, Suite
+
+    _, (spec,) = short_suite
+    specs = [spec, replace(spec, episode_id=spec.episode_id + "-again")]
+    suite_path = tmp_path / "two.json"
+    Suite("two", SUITE_VERSION, specs).save(suite_path)
+    flown = {}
+    for scale in (0.0, 1.0):
+        cfg = DaggerConfig(suite=str(suite_path), rounds=2, episodes_per_round=1, beta0=0.0,
+                           steps_per_round=2, batch_size=2, lr=0.05, workers=1,
+                           fly_residual_scale=scale)  # fmt: skip
+        run(cfg, tmp_path / f"scale-{scale}")
+        for r in range(2):
+            (shard,) = (tmp_path / f"scale-{scale}" / f"round-{r}").glob("shard-*")
+            poses = np.load(shard / "raw_poses.npy")[:, -1]
+            flown[scale, r] = shard.name.endswith("-again"), poses
+    runner = ClosedLoopRunner(render=True)
+    prior = {}
+    try:
+        for s in specs:
+            flight = runner.fly(PursuitPolicy(cfg.prior_config()), s, keep=True)
+            poses = np.stack([d.window.poses[-1] for d in flight.decisions])
+            prior[s.episode_id.endswith("-again")] = poses
+    finally:
+        runner.close()
+    for again, poses in (flown[0.0, 0], flown[0.0, 1], flown[1.0, 0]):
+        assert poses.shape == prior[again].shape and len(poses) > 1
+        assert np.allclose(poses, prior[again], atol=1e-4)
+    again, poses = flown[1.0, 1]  # the residual moved the second decision's pose
+    assert not np.allclose(poses[1], prior[again][1], atol=1e-2)
+
+
+def test_keep_residual_starts_from_the_inits_residual_of_the_same_layout():
+    from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint
+    from cosfly_policy.policies import default_checkpoint
+    from cosfly_policy.training.dagger import DaggerConfig, init_model
+
+    shipped_path = str(default_checkpoint("cosfly-vla"))
+    shipped = load_checkpoint(shipped_path).action_expert.out.weight
+    assert shipped.abs().sum() > 0
+    kept = init_model(shipped_path, DaggerConfig(keep_residual=True, label_scale=4.0))
+    assert torch.equal(kept.action_expert.out.weight, shipped)
+    zeroed = init_model(shipped_path, DaggerConfig(label_scale=4.0))
+    assert not zeroed.action_expert.out.weight.any()
+    with pytest.raises(ValueError, match="another processing config"):
+        init_model(
+            shipped_path, DaggerConfig(keep_residual=True, label_scale=4.0, egocentric=False)
+        )
+    with pytest.raises(ValueError, match="label_scale 4.0, this run has 1.0"):
+        init_model(shipped_path, DaggerConfig(keep_residual=True))

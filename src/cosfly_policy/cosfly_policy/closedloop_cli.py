@@ -43,7 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "320x180) and the full-resolution crop (default: the "
                    "camera's 640x360, as the ROS graph)")  # fmt: skip
     p.add_argument("--pursuit", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override a PursuitConfig field (policy pursuit; repeatable)")  # fmt: skip
+                   help="override a PursuitConfig field: of policy pursuit, or of a learned "
+                   "policy's action prior over its checkpoint's (repeatable)")  # fmt: skip
     p.add_argument("--shadow", action="store_true",
                    help="open loop: the teacher (--teacher; default the expert) flies, the "
                    "policy answers every decision; report the first waypoint's error "
@@ -170,19 +171,31 @@ def first_waypoint_errors(run) -> list[tuple[float, float, float]]:
 
 
 def make(name: str, checkpoint: str | None, pursuit=(), residual_scale=None):
+    """The policy to fly; ``pursuit`` overrides fields of the pursuit policy's config, or
+    of a learned policy's action prior (over its checkpoint's ``prior_config``)."""
     from cosfly_policy.policies import make_policy
+    from cosfly_policy.policies.pursuit import PursuitConfig, PursuitPrior
 
-    if name == "pursuit" and pursuit:
-        from cosfly_policy.policies.pursuit import PursuitConfig
-
+    def overridden(config: PursuitConfig) -> PursuitConfig:
         try:
-            cfg = PursuitConfig().with_overrides(pursuit)
+            return config.with_overrides(pursuit)
         except ValueError as err:
             raise SystemExit(f"--pursuit: {err}") from None
-        return make_policy(name, pursuit_config=cfg)
-    if name == "cosfly-vla" and residual_scale is not None:
-        return make_policy(name, checkpoint=checkpoint, residual_scale=residual_scale)
-    return make_policy(name, checkpoint=checkpoint)
+
+    if name == "pursuit" and pursuit:
+        return make_policy(name, pursuit_config=overridden(PursuitConfig()))
+    kw = (
+        {"residual_scale": residual_scale}
+        if name == "cosfly-vla" and residual_scale is not None
+        else {}
+    )
+    policy = make_policy(name, checkpoint=checkpoint, **kw)
+    if pursuit:
+        prior = getattr(policy, "prior", None)
+        if not isinstance(prior, PursuitPrior):
+            raise SystemExit(f"--pursuit: policy {name} has no pursuit prior to override")
+        policy.prior = PursuitPrior(overridden(prior.config))
+    return policy
 
 
 if __name__ == "__main__":

@@ -113,6 +113,14 @@ class DaggerConfig:
     # "320x180", about 4.7x / 2.6x the frames per second; bench/model_view.py), ""
     # the camera's 640x360 frames. The cache stores the same tensors either way.
     view: str = ""
+    # The share of the learned residual the rounds fly (a policy with a prior). 1 flies the
+    # residual as trained; a checkpoint served at a smaller residual_scale visits other
+    # states, which a round flown at that scale aggregates. Round 0 flies the init, whose
+    # residual starts at zero unless keep_residual.
+    fly_residual_scale: float = 1.0
+    # Start from the init's own residual instead of zero (an init of this run's layout
+    # only): a round 0 that flies a trained checkpoint as served, a retrain that goes on.
+    keep_residual: bool = False
 
     def prior_config(self):
         """The student's PursuitConfig (ValueError on a malformed override)."""
@@ -276,12 +284,20 @@ def v1_checkpoint() -> Path:
 def init_model(source: str, cfg: DaggerConfig) -> CosFlyVLA:
     """A checkpoint carried over to the DAgger config (module docstring); one that already
     has this layout (e.g. an earlier DAgger run's) keeps every weight. Either way, with a
-    prior the action expert's output layer starts at zero: a run starts from its prior."""
+    prior the action expert's output layer starts at zero: a run starts from its prior
+    (``keep_residual``: from the init's own residual)."""
     old = load_checkpoint(source or v1_checkpoint())
     new_cfg = cfg.model_config(old.config)
-    model = old if old.config.processing == new_cfg.processing else _carry_over(old, new_cfg)
+    same_layout = old.config.processing == new_cfg.processing
+    if cfg.keep_residual and not same_layout:
+        raise ValueError(f"keep_residual: {source or V1_CHECKPOINT} has another processing "
+                         "config than this run's, so its residual means something else")  # fmt: skip
+    if cfg.keep_residual and old.metadata.get("label_scale", 1.0) != cfg.label_scale:
+        raise ValueError(f"keep_residual: {source} was trained with label_scale "
+                         f"{old.metadata.get('label_scale', 1.0)}, this run has {cfg.label_scale}")  # fmt: skip
+    model = old if same_layout else _carry_over(old, new_cfg)
     model.config.heads.box_frame = model.box_head.frame = new_cfg.heads.box_frame
-    if new_cfg.processing.prior != "none":
+    if new_cfg.processing.prior != "none" and not cfg.keep_residual:
         torch.nn.init.zeros_(model.action_expert.out.weight)
         torch.nn.init.zeros_(model.action_expert.out.bias)
     model.normaliser = scaled_normaliser(model.config, cfg.label_scale)
@@ -327,7 +343,7 @@ def round_metadata(stage: str, cfg: DaggerConfig, stats: dict) -> dict:
 
 def collect_episode(args: tuple) -> tuple[str, int, int]:
     """Worker: fly one episode, write its shard. -> (episode_id, samples, holds)."""
-    ckpt, spec_dict, beta, seed, shard, teacher, prior_config, history, view = args
+    ckpt, spec_dict, beta, seed, shard, teacher, prior_config, history, view, scale = args
     torch.set_num_threads(1)
     from cosfly_sim.episode import EpisodeSpec
 
@@ -335,10 +351,10 @@ def collect_episode(args: tuple) -> tuple[str, int, int]:
     from cosfly_policy.runner import ClosedLoopRunner, parse_view
 
     spec = EpisodeSpec.from_dict(spec_dict)
-    # The round flies what it trains: the whole residual, whatever a checkpoint serves with,
-    # over the run's own prior (prior_overrides), whatever the init checkpoint recorded.
-    policy = CosFlyVLAPolicy(checkpoint=ckpt, flow_source="mean", seed=seed, residual_scale=1.0,
-                             prior_config=prior_config)  # fmt: skip
+    # The round flies its own residual share (fly_residual_scale), whatever a checkpoint
+    # serves with, over the run's own prior (prior_overrides), whatever the init recorded.
+    policy = CosFlyVLAPolicy(checkpoint=ckpt, flow_source="mean", seed=seed,
+                             residual_scale=scale, prior_config=prior_config)  # fmt: skip
     runner = ClosedLoopRunner(render=True, history=history, view=parse_view(view),
                               crop_size=policy.config.processing.crop_size)  # fmt: skip
     try:
@@ -432,8 +448,10 @@ def _train_steps(
 
 
 def _progress_key(cfg: DaggerConfig, r: int, samples: int) -> str:
-    # the worker count changes no result, so a resume may use another
-    fields = {k: v for k, v in asdict(cfg).items() if k != "workers"}
+    # The worker count changes no result, so a resume may use another; a field at its
+    # default is left out, so that a field added since the file was saved keeps it valid.
+    default = asdict(DaggerConfig())
+    fields = {k: v for k, v in asdict(cfg).items() if k != "workers" and v != default[k]}
     return json.dumps({**fields, "round": r, "samples": samples}, sort_keys=True)
 
 
@@ -546,7 +564,7 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
             if not shard.exists():
                 jobs.append((str(ckpt), spec.to_dict(), beta, cfg.seed * 7919 + r * 101 + e,
                              str(shard), cfg.teacher, prior_config, cfg.history,
-                             cfg.view))  # fmt: skip
+                             cfg.view, cfg.fly_residual_scale))  # fmt: skip
         t0 = time.monotonic()
         log.info("round %d: %d episodes to fly (beta %.2f) with %s", r, len(jobs), beta, ckpt)
         with mp.get_context("spawn").Pool(cfg.workers) as pool:
@@ -653,6 +671,8 @@ OPTION_HELP = {
     "box_frame": "image, or crop: the box relative to the crop around the last known box",
     "history": "history the rounds' windows carry: truth, or predicted (the policy's own boxes)",
     "view": "render only what the model consumes: 160x90 or 320x180 (default: 640x360 frames)",
+    "fly_residual_scale": "the share of the learned residual the rounds fly",
+    "keep_residual": "start from the init's residual instead of zero (same layout only)",
 }
 
 
