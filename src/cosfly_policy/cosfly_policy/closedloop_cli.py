@@ -173,29 +173,24 @@ def first_waypoint_errors(run) -> list[tuple[float, float, float]]:
 def make(name: str, checkpoint: str | None, pursuit=(), residual_scale=None):
     """The policy to fly; ``pursuit`` overrides fields of the pursuit policy's config, or
     of a learned policy's action prior (over its checkpoint's ``prior_config``)."""
-    from cosfly_policy.policies import make_policy
-    from cosfly_policy.policies.pursuit import PursuitConfig, PursuitPrior
+    from cosfly_policy.policies import DEFAULT_CHECKPOINT_DIRS, make_policy
+    from cosfly_policy.policies.pursuit import PursuitConfig
 
-    def overridden(config: PursuitConfig) -> PursuitConfig:
-        try:
-            return config.with_overrides(pursuit)
-        except ValueError as err:
-            raise SystemExit(f"--pursuit: {err}") from None
-
-    if name == "pursuit" and pursuit:
-        return make_policy(name, pursuit_config=overridden(PursuitConfig()))
-    kw = (
-        {"residual_scale": residual_scale}
-        if name == "cosfly-vla" and residual_scale is not None
-        else {}
-    )
-    policy = make_policy(name, checkpoint=checkpoint, **kw)
-    if pursuit:
-        prior = getattr(policy, "prior", None)
-        if not isinstance(prior, PursuitPrior):
-            raise SystemExit(f"--pursuit: policy {name} has no pursuit prior to override")
-        policy.prior = PursuitPrior(overridden(prior.config))
-    return policy
+    kw = {}
+    if name == "cosfly-vla" and residual_scale is not None:
+        kw["residual_scale"] = residual_scale
+    try:
+        if name == "pursuit" and pursuit:
+            return make_policy(name, pursuit_config=PursuitConfig().with_overrides(pursuit))
+        if pursuit and name not in DEFAULT_CHECKPOINT_DIRS:
+            raise ValueError(f"policy {name} has no pursuit prior to override")
+        if pursuit:
+            kw["prior_overrides"] = pursuit
+        return make_policy(name, checkpoint=checkpoint, **kw)
+    except ValueError as err:
+        if not pursuit:
+            raise
+        raise SystemExit(f"--pursuit: {err}") from None
 
 
 if __name__ == "__main__":

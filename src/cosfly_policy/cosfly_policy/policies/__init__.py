@@ -115,6 +115,7 @@ def make_policy(
         path = _resolve_checkpoint(name, checkpoint, fallback)
         config = kw.pop("config", None)
         seed = int(kw.pop("seed", 0))
+        prior_overrides = kw.pop("prior_overrides", ())
         if kw:
             raise TypeError(f"openvla-style: unexpected keyword(s) {sorted(kw)}")
         if path is not None:
@@ -126,7 +127,7 @@ def make_policy(
             with torch.random.fork_rng(devices=[]):  # leave the caller's RNG alone
                 torch.manual_seed(seed)
                 model = OpenVLAStyle(config or OpenVLAStyleConfig())
-        return OpenVLAStylePolicy(model, device=device)
+        return OpenVLAStylePolicy(model, device=device, prior_overrides=prior_overrides)
     raise ValueError(f"unknown policy {name!r}; expected one of {', '.join(POLICY_NAMES)}")
 
 

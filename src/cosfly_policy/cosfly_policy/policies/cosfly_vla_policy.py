@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -21,16 +22,23 @@ log = logging.getLogger(__name__)
 
 
 def action_prior(
-    processing: ProcessingConfig, metadata: dict, prior_config: PursuitConfig | None = None
+    processing: ProcessingConfig,
+    metadata: dict,
+    prior_config: PursuitConfig | None = None,
+    prior_overrides: Iterable[str] = (),
 ) -> PursuitPrior | None:
     """The trail-pursuit prior a model with this processing reads (its chunk, or only its
     target estimate), or None; its geometry from ``prior_config``, else the checkpoint
-    metadata's ``prior_config`` fields over ``PursuitConfig()``'s defaults."""
+    metadata's ``prior_config`` fields over ``PursuitConfig()``'s defaults, with
+    ``prior_overrides`` (``FIELD=VALUE``) applied. ValueError: overrides of no prior."""
+    overrides = list(prior_overrides)
     if processing.prior != "pursuit" and not processing.target_features:
+        if overrides:
+            raise ValueError("this model reads no pursuit prior to override")
         return None
     if prior_config is None:
         prior_config = PursuitConfig(**metadata.get("prior_config", {}))
-    return PursuitPrior(prior_config)
+    return PursuitPrior(prior_config.with_overrides(overrides))
 
 
 def read_prior(
@@ -92,6 +100,7 @@ class CosFlyVLAPolicy:
         flow_source: str | None = None,
         residual_scale: float | None = None,
         prior_config: PursuitConfig | None = None,
+        prior_overrides: Iterable[str] = (),
     ) -> None:
         if flow_source not in (None, "noise", "mean"):
             raise ValueError(f"flow_source: expected 'noise' or 'mean', got {flow_source!r}")
@@ -117,7 +126,8 @@ class CosFlyVLAPolicy:
             log.info("cosfly-vla: loaded %s (flow_source %s)", checkpoint, self.flow_source)
         self.flow_steps = flow_steps or self.model.config.action_expert.flow_steps
         self.generator = torch.Generator(self.device)
-        self.prior = action_prior(self.config.processing, self.model.metadata, prior_config)
+        self.prior = action_prior(self.config.processing, self.model.metadata, prior_config,
+                                  prior_overrides)  # fmt: skip
         self.reset()
 
     @property

@@ -23,6 +23,7 @@ tokenizer hash, metadata); loading a checkpoint of another config names the diff
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -237,10 +238,11 @@ class OpenVLAStylePolicy:
         model: OpenVLAStyle,
         device: str | torch.device = "cpu",
         prior_config: PursuitConfig | None = None,
+        prior_overrides: Iterable[str] = (),
     ) -> None:
         self.model = model.to(device).eval()
         vla = model.config.vla
-        self.prior = action_prior(vla.processing, model.metadata, prior_config)
+        self.prior = action_prior(vla.processing, model.metadata, prior_config, prior_overrides)
 
     def reset(self) -> None:
         if self.prior is not None:

@@ -289,12 +289,14 @@ def init_model(source: str, cfg: DaggerConfig) -> CosFlyVLA:
     old = load_checkpoint(source or v1_checkpoint())
     new_cfg = cfg.model_config(old.config)
     same_layout = old.config.processing == new_cfg.processing
-    if cfg.keep_residual and not same_layout:
-        raise ValueError(f"keep_residual: {source or V1_CHECKPOINT} has another processing "
-                         "config than this run's, so its residual means something else")  # fmt: skip
-    if cfg.keep_residual and old.metadata.get("label_scale", 1.0) != cfg.label_scale:
-        raise ValueError(f"keep_residual: {source} was trained with label_scale "
-                         f"{old.metadata.get('label_scale', 1.0)}, this run has {cfg.label_scale}")  # fmt: skip
+    if cfg.keep_residual:
+        name, trained_scale = source or V1_CHECKPOINT, old.metadata.get("label_scale", 1.0)
+        if not same_layout:
+            raise ValueError(f"keep_residual: {name} has another processing config than "
+                             "this run's, so its residual means something else")  # fmt: skip
+        if trained_scale != cfg.label_scale:
+            raise ValueError(f"keep_residual: {name} was trained with label_scale "
+                             f"{trained_scale}, this run has {cfg.label_scale}")  # fmt: skip
     model = old if same_layout else _carry_over(old, new_cfg)
     model.config.heads.box_frame = model.box_head.frame = new_cfg.heads.box_frame
     if new_cfg.processing.prior != "none" and not cfg.keep_residual:
