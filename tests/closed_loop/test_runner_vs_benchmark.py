@@ -132,3 +132,8 @@ def test_pursuit_overrides_reach_a_learned_policys_prior():
         make("servo", None, ["standoff_m=20"])
     with pytest.raises(SystemExit, match="nope"):
         make("cosfly-vla", None, ["nope=1"])
+    # The shipped checkpoint serves its own flow step count; --flow-steps overrides it.
+    assert shipped.flow_steps == shipped.model.metadata["flow_steps"]
+    assert make("cosfly-vla", None, flow_steps=8).flow_steps == 8
+    with pytest.raises(SystemExit, match="no flow expert"):
+        make("servo", None, flow_steps=4)

@@ -81,3 +81,32 @@ def test_flow_mean_serving_is_the_euler_integral_from_zero():
     assert torch.equal(model.flow_start(3, "mean"), zero.expand(3, -1, -1))
     with pytest.raises(ValueError, match="flow source"):
         model.flow_start(1, "zero")
+
+
+def test_flow_steps_come_from_the_checkpoint_unless_asked(tmp_path):
+    from cosfly_policy.models.cosfly_vla.checkpoint import save_checkpoint
+    from cosfly_policy.models.cosfly_vla.processing import process_window
+
+    policy = CosFlyVLAPolicy(config=CosFlyVLAConfig.tiny(), seed=4, flow_source="mean")
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():  # a fresh expert answers zero (adaLN-Zero); give it a flow to follow
+        for param in policy.model.action_expert.parameters():
+            param.add_(0.2 * torch.randn(param.shape, generator=gen))
+    save_checkpoint(policy.model, tmp_path / "one", {"flow_source": "mean", "flow_steps": 1})
+    served = CosFlyVLAPolicy(checkpoint=tmp_path / "one")
+    assert served.flow_steps == 1 and policy.flow_steps == policy.config.action_expert.flow_steps
+    assert CosFlyVLAPolicy(checkpoint=tmp_path / "one", flow_steps=4).flow_steps == 4
+    # One step from x0 = 0 flies the velocity at (0, t = 0), and differs from eight.
+    window = synthetic_window(6)[0]
+    model = served.model
+    inputs = process_window(window, model.config.processing, model.config.scales)
+    cfg = model.config.action_expert
+    zero = torch.zeros((1, cfg.horizon, cfg.action_dim))
+    with torch.no_grad():
+        z, _ = model.encode(model.backbone_inputs(inputs))
+        velocity = model.action_expert(zero, torch.zeros(1), z["act"])[0]
+    np.testing.assert_allclose(served.predict(window).chunk, model.normaliser.to_wire(velocity),
+                               rtol=1e-5, atol=1e-6)  # fmt: skip
+    assert not np.allclose(served.predict(window).chunk, policy.predict(window).chunk)
+    with pytest.raises(ValueError, match="flow_steps"):
+        CosFlyVLAPolicy(config=CosFlyVLAConfig.tiny(), flow_steps=0)

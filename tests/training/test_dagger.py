@@ -120,11 +120,22 @@ def test_a_round_flies_trains_and_resumes(short_suite, tmp_path):
 
     argv = ["--out", str(out), "--suite", str(suite_path), "--rounds", "1",
             "--episodes-per-round", "1", "--steps-per-round", "3", "--batch-size", "2",
-            "--workers", "1", "--export", str(tmp_path / "served"), "--serve-residual-scale", "0"]  # fmt: skip
+            "--workers", "1", "--export", str(tmp_path / "served"), "--serve-residual-scale", "0",
+            "--serve-flow-steps", "1"]  # fmt: skip
     assert main(argv) == 0
     served = load_checkpoint(tmp_path / "served")
     assert served.metadata["residual_scale"] == 0.0 and served.metadata["stage"] == "dagger-0"
+    assert served.metadata["flow_steps"] == 1
+    assert main([*argv[:-1], "0"]) == 2
     assert served.metadata["prior_config"]["standoff_m"] == 14.0
+    # More rounds extend the finished run: round 0 is kept, round 1 trains from it (this
+    # one-episode suite has no episode left to fly, so on the same cache).
+    extended = run(replace(cfg, rounds=2), out)
+    assert extended == out / "round-1" / "checkpoint"
+    assert (out / "round-0" / "done.json").stat().st_mtime_ns == stamp
+    round1 = json.loads((out / "round-1" / "done.json").read_text())
+    assert round1["round"] == 1 and round1["samples"] == done["samples"]
+    assert load_checkpoint(extended).metadata["stage"] == "dagger-1"
     cfg.lr = 1.0
     with pytest.raises(ValueError, match="different config"):
         run(cfg, out)

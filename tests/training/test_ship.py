@@ -56,6 +56,9 @@ def test_steps_parse_with_the_real_clis_and_chain_into_each_other(tmp_path):
     assert rounds["rounds"] * rounds["episodes_per_round"] == 240
     assert Path(fit["cache_from"]) == Path(rounds["out"]) and fit["steps_per_round"] == 3000
     assert fit["serve_residual_scale"] == 0.5 and Path(fit["export"]) == steps[-1].output
+    served = read_checkpoint_doc(DEFAULT)[1]["metadata"]  # the chain exports what ships
+    assert fit["serve_flow_steps"] == served["flow_steps"] == 1
+    assert fit["serve_residual_scale"] == served["residual_scale"]
     assert fit["label_scale"] == rounds["label_scale"] == 4.0
 
 

@@ -35,6 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--residual-scale", type=float, default=None,
                    help="cosfly-vla with a prior: scale of the learned residual (default: "
                    "the checkpoint's)")  # fmt: skip
+    p.add_argument("--flow-steps", type=int, default=None,
+                   help="cosfly-vla: Euler steps of the flow expert (default: the "
+                   "checkpoint's)")  # fmt: skip
     p.add_argument("--history", default="truth", choices=("truth", "predicted"))
     p.add_argument("--no-render", action="store_true",
                    help="skip the camera (only for policies that never read pixels)")  # fmt: skip
@@ -95,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     teach = {} if args.teacher is None else {"teacher": args.teacher, "expert_prob": 1.0,
                                               "rng": np.random.default_rng(0)}  # fmt: skip
     shadow_teacher = args.teacher or "expert"  # who flies a --shadow run
-    policy = make(args.policy, args.checkpoint, args.pursuit, args.residual_scale)
+    policy = make(args.policy, args.checkpoint, args.pursuit, args.residual_scale, args.flow_steps)
     runs, shadow = [], []
     t0 = time.monotonic()
     try:
@@ -170,7 +173,7 @@ def first_waypoint_errors(run) -> list[tuple[float, float, float]]:
     return out
 
 
-def make(name: str, checkpoint: str | None, pursuit=(), residual_scale=None):
+def make(name: str, checkpoint: str | None, pursuit=(), residual_scale=None, flow_steps=None):
     """The policy to fly; ``pursuit`` overrides fields of the pursuit policy's config, or
     of a learned policy's action prior (over its checkpoint's ``prior_config``)."""
     from cosfly_policy.policies import DEFAULT_CHECKPOINT_DIRS, make_policy
@@ -179,6 +182,10 @@ def make(name: str, checkpoint: str | None, pursuit=(), residual_scale=None):
     kw = {}
     if name == "cosfly-vla" and residual_scale is not None:
         kw["residual_scale"] = residual_scale
+    if flow_steps is not None:
+        if name != "cosfly-vla":
+            raise SystemExit(f"--flow-steps: policy {name} has no flow expert")
+        kw["flow_steps"] = flow_steps
     try:
         if name == "pursuit" and pursuit:
             return make_policy(name, pursuit_config=PursuitConfig().with_overrides(pursuit))

@@ -76,6 +76,10 @@ class CosFlyVLAPolicy:
     residual_scale: with an action prior, the chunk flown is prior + scale x the flow
                  expert's residual; None (default): the checkpoint metadata's
                  ``residual_scale``, else 1. 0 flies the prior alone (the ablation floor).
+    flow_steps:  Euler steps of the flow expert; None (default): the checkpoint
+                 metadata's ``flow_steps``, else the model config's (8). From x0 = 0, one
+                 step answers the velocity at (0, t = 0), i.e. the regression mean of the
+                 labels; more steps follow the flow from the prior's mode.
     prior_config: the action prior's geometry (stand-off, view elevation, ...); None
                  (default): the checkpoint metadata's ``prior_config`` fields over
                  ``PursuitConfig()``'s defaults.
@@ -122,9 +126,16 @@ class CosFlyVLAPolicy:
         if residual_scale is None:
             residual_scale = float(self.model.metadata.get("residual_scale", 1.0))
         self.residual_scale = float(residual_scale)
+        if flow_steps is None:  # a checkpoint may be served at another count than trained
+            flow_steps = self.model.metadata.get(
+                "flow_steps", self.model.config.action_expert.flow_steps
+            )
+        self.flow_steps = int(flow_steps)
+        if self.flow_steps < 1:
+            raise ValueError(f"flow_steps: expected at least 1, got {flow_steps}")
         if checkpoint is not None:
-            log.info("cosfly-vla: loaded %s (flow_source %s)", checkpoint, self.flow_source)
-        self.flow_steps = flow_steps or self.model.config.action_expert.flow_steps
+            log.info("cosfly-vla: loaded %s (flow_source %s, %d flow step(s), residual x%g)",
+                     checkpoint, self.flow_source, self.flow_steps, self.residual_scale)  # fmt: skip
         self.generator = torch.Generator(self.device)
         self.prior = action_prior(self.config.processing, self.model.metadata, prior_config,
                                   prior_overrides)  # fmt: skip

@@ -450,10 +450,12 @@ def _train_steps(
 
 
 def _progress_key(cfg: DaggerConfig, r: int, samples: int) -> str:
-    # The worker count changes no result, so a resume may use another; a field at its
-    # default is left out, so that a field added since the file was saved keeps it valid.
+    # The worker and round counts change no round's result, so a resume may use others; a
+    # field at its default is left out, so that a field added since the file was saved
+    # keeps it valid.
     default = asdict(DaggerConfig())
-    fields = {k: v for k, v in asdict(cfg).items() if k != "workers" and v != default[k]}
+    ignored = ("workers", "rounds")
+    fields = {k: v for k, v in asdict(cfg).items() if k not in ignored and v != default[k]}
     return json.dumps({**fields, "round": r, "samples": samples}, sort_keys=True)
 
 
@@ -535,11 +537,14 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     stored = out / "dagger_config.json"
     # Fields added since a run started take their defaults, which keep the old behaviour;
-    # the worker count may differ (it changes no result).
+    # the worker count may differ (it changes no result), and so may the round count: a
+    # round's episodes, mixing rate and steps depend on its index only, so more rounds
+    # extend a finished run and fewer stop it early.
     started = (
         {**asdict(DaggerConfig()), **json.loads(stored.read_text())} if stored.exists() else None
     )
-    if started is not None and {**started, "workers": cfg.workers} != asdict(cfg):
+    unchanged = {"workers": cfg.workers, "rounds": cfg.rounds}
+    if started is not None and {**started, **unchanged} != asdict(cfg):
         raise ValueError(f"{stored}: a resume with a different config (delete {out} or match it)")
     prior_config = cfg.prior_config()
     stored.write_text(json.dumps(asdict(cfg), indent=1))
@@ -690,6 +695,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--serve-residual-scale", type=float, default=None,
                    help="with --export: the residual_scale the exported checkpoint is served "
                    "with (metadata; default: 1, the residual as trained)")  # fmt: skip
+    p.add_argument("--serve-flow-steps", type=int, default=None,
+                   help="with --export: the flow expert's Euler steps the exported checkpoint "
+                   "is served with (metadata; default: the model config's)")  # fmt: skip
     p.add_argument("--cache-from", default=None,
                    help="retrain on these runs' cached decisions (comma-separated run "
                         "folders), fly nothing")  # fmt: skip
@@ -713,6 +721,10 @@ def main(argv: list[str] | None = None) -> int:
     export = args.pop("export")
     cache_from = args.pop("cache_from")
     serve_scale = args.pop("serve_residual_scale")
+    serve_steps = args.pop("serve_flow_steps")
+    if serve_steps is not None and serve_steps < 1:
+        print("cosfly-train dagger: error: --serve-flow-steps must be at least 1", file=sys.stderr)
+        return 2
     try:
         if cache_from:
             caches = [Path(c) for c in cache_from.split(",") if c]
@@ -724,6 +736,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if export:
         served = {} if serve_scale is None else {"residual_scale": serve_scale}
+        if serve_steps is not None:
+            served["flow_steps"] = serve_steps
         load, save = checkpoint_io(args["head"])
         model = load(ckpt)
         save(model, export, {**model.metadata, **served})

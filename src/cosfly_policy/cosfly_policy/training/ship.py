@@ -9,7 +9,8 @@ what is finished and resumes the step that was running:
 2. ``v6``: two DAgger rounds with the privileged expert over the trail-pursuit prior at v3's
    geometry (28 m), exported served at residual 0 (the weights of ``checkpoints/v6``);
 3. ``rounds``: three rounds with the correction teacher on the model view, 5x the decisions;
-4. ``fit``: 3,000 more steps on the whole cache, exported served at half its residual.
+4. ``fit``: 3,000 more steps on the whole cache, exported served at half its residual and
+   one Euler step of the flow expert (its mean answer; model card v12).
 
 ``--export`` copies the result (the ``fit`` step's export) to a checkpoint folder, e.g. the
 package's ``checkpoints/default``. Per-step wall times go to ``ship.json`` in the run folder.
@@ -104,11 +105,11 @@ def ship_steps(out: Path, data: Path, workers: int = 2) -> list[Step]:
         ),
         Step(
             "fit",
-            "3,000 steps on the whole cache, served at half the residual",
+            "3,000 steps on the whole cache, served at half the residual, one flow step",
             _argv(
                 "dagger --init-from {init} --cache-from {cache} --out {run} --rounds 1 "
                 "--steps-per-round 3000 " + learned + " --export {default} "
-                "--serve-residual-scale 0.5",
+                "--serve-residual-scale 0.5 --serve-flow-steps 1",
                 init=last_round / "checkpoint",
                 cache=rounds,
                 run=out / "dagger-v8-fit",
