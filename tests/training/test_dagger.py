@@ -318,15 +318,15 @@ def test_a_round_flies_the_share_of_the_residual_it_is_given(short_suite, tmp_pa
     suite_path = tmp_path / "two.json"
     Suite("two", SUITE_VERSION, specs).save(suite_path)
     flown = {}
-    for scale in (0.0, 1.0):
+    for scale, steps in ((0.0, 0), (1.0, 0), (1.0, 1)):
         cfg = DaggerConfig(suite=str(suite_path), rounds=2, episodes_per_round=1, beta0=0.0,
                            steps_per_round=2, batch_size=2, lr=0.05, workers=1,
-                           fly_residual_scale=scale)  # fmt: skip
-        run(cfg, tmp_path / f"scale-{scale}")
+                           fly_residual_scale=scale, fly_flow_steps=steps)  # fmt: skip
+        run(cfg, tmp_path / f"scale-{scale}-steps-{steps}")
         for r in range(2):
-            (shard,) = (tmp_path / f"scale-{scale}" / f"round-{r}").glob("shard-*")
+            (shard,) = (tmp_path / f"scale-{scale}-steps-{steps}" / f"round-{r}").glob("shard-*")
             poses = np.load(shard / "raw_poses.npy")[:, -1]
-            flown[scale, r] = shard.name.endswith("-again"), poses
+            flown[scale, steps, r] = shard.name.endswith("-again"), poses
     runner = ClosedLoopRunner(render=True)
     prior = {}
     try:
@@ -336,11 +336,14 @@ def test_a_round_flies_the_share_of_the_residual_it_is_given(short_suite, tmp_pa
             prior[s.episode_id.endswith("-again")] = poses
     finally:
         runner.close()
-    for again, poses in (flown[0.0, 0], flown[0.0, 1], flown[1.0, 0]):
+    for again, poses in (flown[0.0, 0, 0], flown[0.0, 0, 1], flown[1.0, 0, 0], flown[1.0, 1, 0]):
         assert poses.shape == prior[again].shape and len(poses) > 1
         assert np.allclose(poses, prior[again], atol=1e-4)
-    again, poses = flown[1.0, 1]  # the residual moved the second decision's pose
+    again, poses = flown[1.0, 0, 1]  # the residual moved the second decision's pose
     assert not np.allclose(poses[1], prior[again][1], atol=1e-2)
+    # The same trained round flown with one flow step goes elsewhere than with eight.
+    one_again, one_step = flown[1.0, 1, 1]
+    assert one_again == again and not np.allclose(one_step[1:], poses[1:], atol=1e-3)
 
 
 def test_keep_residual_starts_from_the_inits_residual_of_the_same_layout():

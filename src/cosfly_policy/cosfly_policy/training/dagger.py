@@ -118,6 +118,9 @@ class DaggerConfig:
     # states, which a round flown at that scale aggregates. Round 0 flies the init, whose
     # residual starts at zero unless keep_residual.
     fly_residual_scale: float = 1.0
+    # The flow expert's Euler steps the rounds fly; 0: the model config's (8). A checkpoint
+    # served with another count (its metadata's flow_steps) visits other states.
+    fly_flow_steps: int = 0
     # Start from the init's own residual instead of zero (an init of this run's layout
     # only): a round 0 that flies a trained checkpoint as served, a retrain that goes on.
     keep_residual: bool = False
@@ -345,7 +348,7 @@ def round_metadata(stage: str, cfg: DaggerConfig, stats: dict) -> dict:
 
 def collect_episode(args: tuple) -> tuple[str, int, int]:
     """Worker: fly one episode, write its shard. -> (episode_id, samples, holds)."""
-    ckpt, spec_dict, beta, seed, shard, teacher, prior_config, history, view, scale = args
+    ckpt, spec_dict, beta, seed, shard, teacher, prior_config, history, view, scale, steps = args
     torch.set_num_threads(1)
     from cosfly_sim.episode import EpisodeSpec
 
@@ -353,10 +356,11 @@ def collect_episode(args: tuple) -> tuple[str, int, int]:
     from cosfly_policy.runner import ClosedLoopRunner, parse_view
 
     spec = EpisodeSpec.from_dict(spec_dict)
-    # The round flies its own residual share (fly_residual_scale), whatever a checkpoint
-    # serves with, over the run's own prior (prior_overrides), whatever the init recorded.
-    policy = CosFlyVLAPolicy(checkpoint=ckpt, flow_source="mean", seed=seed,
-                             residual_scale=scale, prior_config=prior_config)  # fmt: skip
+    # The round flies its own residual share and flow steps (fly_residual_scale,
+    # fly_flow_steps), whatever a checkpoint serves with, over the run's own prior
+    # (prior_overrides), whatever the init recorded.
+    policy = CosFlyVLAPolicy(checkpoint=ckpt, flow_source="mean", seed=seed, residual_scale=scale,
+                             flow_steps=steps or None, prior_config=prior_config)  # fmt: skip
     runner = ClosedLoopRunner(render=True, history=history, view=parse_view(view),
                               crop_size=policy.config.processing.crop_size)  # fmt: skip
     try:
@@ -571,7 +575,7 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
             if not shard.exists():
                 jobs.append((str(ckpt), spec.to_dict(), beta, cfg.seed * 7919 + r * 101 + e,
                              str(shard), cfg.teacher, prior_config, cfg.history,
-                             cfg.view, cfg.fly_residual_scale))  # fmt: skip
+                             cfg.view, cfg.fly_residual_scale, cfg.fly_flow_steps))  # fmt: skip
         t0 = time.monotonic()
         log.info("round %d: %d episodes to fly (beta %.2f) with %s", r, len(jobs), beta, ckpt)
         with mp.get_context("spawn").Pool(cfg.workers) as pool:
@@ -679,6 +683,7 @@ OPTION_HELP = {
     "history": "history the rounds' windows carry: truth, or predicted (the policy's own boxes)",
     "view": "render only what the model consumes: 160x90 or 320x180 (default: 640x360 frames)",
     "fly_residual_scale": "the share of the learned residual the rounds fly",
+    "fly_flow_steps": "the flow expert's Euler steps the rounds fly (0: the model config's)",
     "keep_residual": "start from the init's residual instead of zero (same layout only)",
 }
 
