@@ -137,3 +137,5 @@ def test_pursuit_overrides_reach_a_learned_policys_prior():
     assert make("cosfly-vla", None, flow_steps=8).flow_steps == 8
     with pytest.raises(SystemExit, match="no flow expert"):
         make("servo", None, flow_steps=4)
+    with pytest.raises(SystemExit, match="flow_steps: expected at least 1"):
+        make("cosfly-vla", None, flow_steps=0)

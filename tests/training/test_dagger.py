@@ -302,6 +302,8 @@ def test_a_round_on_the_model_view_caches_what_the_live_frames_give(short_suite,
     assert 0.0 < float((view_in.frames - live_in.frames).abs().mean()) < 0.05
     with pytest.raises(ValueError, match="view: 100x50"):
         run(DaggerConfig(suite=str(suite_path), view="100x50"), tmp_path / "bad")
+    with pytest.raises(ValueError, match="fly_flow_steps"):
+        run(DaggerConfig(suite=str(suite_path), fly_flow_steps=-1), tmp_path / "bad")
 
 
 def test_a_round_flies_the_share_of_the_residual_it_is_given(short_suite, tmp_path):

@@ -194,10 +194,8 @@ def make(name: str, checkpoint: str | None, pursuit=(), residual_scale=None, flo
         if pursuit:
             kw["prior_overrides"] = pursuit
         return make_policy(name, checkpoint=checkpoint, **kw)
-    except ValueError as err:
-        if not pursuit:
-            raise
-        raise SystemExit(f"--pursuit: {err}") from None
+    except ValueError as err:  # a bad --pursuit field or --flow-steps count, named
+        raise SystemExit(f"cosfly-closedloop: {err}") from None
 
 
 if __name__ == "__main__":

@@ -538,6 +538,10 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
         raise ValueError(f"view: {err}") from None
     if cfg.head != "flow":
         raise ValueError(f"head {cfg.head}: a retrain on cached decisions only (--cache-from)")
+    if cfg.fly_flow_steps < 0:
+        raise ValueError(
+            f"fly_flow_steps: expected 0 (the model's) or more, got {cfg.fly_flow_steps}"
+        )
     out.mkdir(parents=True, exist_ok=True)
     stored = out / "dagger_config.json"
     # Fields added since a run started take their defaults, which keep the old behaviour;
