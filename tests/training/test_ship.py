@@ -62,6 +62,23 @@ def test_steps_parse_with_the_real_clis_and_chain_into_each_other(tmp_path):
     assert fit["label_scale"] == rounds["label_scale"] == 4.0
 
 
+def test_the_shortening_knobs_reach_only_the_steps_they_name(tmp_path):
+    from cosfly_policy.training.dagger import build_parser
+
+    def parsed(**knobs):
+        steps = ship_steps(tmp_path / "ship", tmp_path / "data", **knobs)
+        return [vars(build_parser().parse_args(list(s.argv[1:]))) for s in steps[1:]]
+
+    v6, rounds, fit = parsed()
+    assert v6["view"] == "" and rounds["steps_per_round"] == 800  # the v12 chain by default
+    short = parsed(v6_view="160x90", round_steps=400)
+    assert short[0]["view"] == "160x90" and short[1]["steps_per_round"] == 400
+    assert short[1]["view"] == rounds["view"] and short[2] == fit  # the rest unchanged
+    assert {k: v for k, v in short[0].items() if k != "view"} == {
+        k: v for k, v in v6.items() if k != "view"
+    }
+
+
 def test_a_rerun_skips_finished_steps_and_resumes_the_first_unfinished(tmp_path):
     steps = ship_steps(tmp_path / "ship", tmp_path / "data")
     finish(steps[0])
@@ -107,8 +124,9 @@ def test_the_command_exports_the_finished_chain_and_dry_run_lists_what_is_left(t
     assert done.returncode == 0, done.stderr
     for name in (WEIGHTS_FILE, CONFIG_FILE):
         assert (dest / name).read_bytes() == (DEFAULT / name).read_bytes()
-    bad = subprocess.run([*cli, "--workers", "0"], capture_output=True, text=True)
-    assert bad.returncode == 2 and "--workers" in bad.stderr
+    for flag in ("--workers", "--round-steps"):
+        bad = subprocess.run([*cli, flag, "0"], capture_output=True, text=True)
+        assert bad.returncode == 2 and flag in bad.stderr
 
 
 def test_help_names_the_steps():

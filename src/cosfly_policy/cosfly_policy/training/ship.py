@@ -58,9 +58,16 @@ def _argv(template: str, **paths: Path | str | int) -> tuple[str, ...]:
     return tuple(shlex.split(template.format(**{k: shlex.quote(str(v)) for k, v in paths.items()})))
 
 
-def ship_steps(out: Path, data: Path, workers: int = 2) -> list[Step]:
-    """The chain under run folder ``out``; each step starts from the previous one's output."""
+def ship_steps(
+    out: Path, data: Path, workers: int = 2, v6_view: str = "", round_steps: int = 800
+) -> list[Step]:
+    """The chain under run folder ``out``; each step starts from the previous one's output.
+
+    ``v6_view`` (e.g. ``160x90``) flies the v6 step's rounds on the model view instead of the
+    live 640x360 frames, and ``round_steps`` sets the training steps of each of the three
+    correction rounds: both shorten the chain and both change every weight after them."""
     sft, v6, rounds = out / "sft-v1", out / "v6", out / "dagger-v8"
+    view = f" --view {shlex.quote(v6_view)}" if v6_view else ""
     last_round = rounds / "round-2"
     learned = "--label-scale 4 --action-loss-only true"
     return [
@@ -81,7 +88,7 @@ def ship_steps(out: Path, data: Path, workers: int = 2) -> list[Step]:
             _argv(
                 "dagger --init-from {sft} --out {run} --rounds 2 --episodes-per-round 20 "
                 "--steps-per-round 600 --prior-overrides " + V3_PRIOR + " --workers {workers} "
-                "--export {v6} --serve-residual-scale 0",
+                "--export {v6} --serve-residual-scale 0" + view,
                 sft=sft,
                 run=out / "dagger-v3",
                 workers=workers,
@@ -94,9 +101,10 @@ def ship_steps(out: Path, data: Path, workers: int = 2) -> list[Step]:
             "three rounds with the correction teacher on the model view",
             _argv(
                 "dagger --init-from {v6} --teacher correction " + learned + " --suite "
-                "train,train-mixed --rounds 3 --episodes-per-round 80 --steps-per-round 800 "
+                "train,train-mixed --rounds 3 --episodes-per-round 80 --steps-per-round {steps} "
                 "--view 160x90 --workers {workers} --out {run}",
                 v6=v6,
+                steps=round_steps,
                 workers=workers,
                 run=rounds,
             ),
@@ -159,6 +167,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--workers", type=int, default=2,
                    help="rollout workers of the DAgger steps (default: %(default)s)")  # fmt: skip
+    p.add_argument("--v6-view", default="", metavar="WxH",
+                   help="fly the v6 step on this model view (e.g. 160x90) instead of the live "
+                   "640x360 frames; shorter, different weights (default: live)")  # fmt: skip
+    p.add_argument("--round-steps", type=int, default=800,
+                   help="training steps of each correction round (default: %(default)s)")  # fmt: skip
     p.add_argument("--export", help="copy the final checkpoint here (e.g. checkpoints/default)")
     p.add_argument("--dry-run", action="store_true", help="print the steps still to run and exit")
     return p
@@ -170,8 +183,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.workers < 1:
         print("cosfly-train ship: error: --workers must be at least 1", file=sys.stderr)
         return 2
+    if args.round_steps < 1:
+        print("cosfly-train ship: error: --round-steps must be at least 1", file=sys.stderr)
+        return 2
     out = Path(args.out)
-    steps = ship_steps(out, Path(args.data), args.workers)
+    steps = ship_steps(out, Path(args.data), args.workers, args.v6_view, args.round_steps)
     if args.dry_run:
         for step in steps:
             print(f"# {step.name}: {'done' if step.done() else step.what}")
