@@ -124,9 +124,9 @@ def test_the_command_exports_the_finished_chain_and_dry_run_lists_what_is_left(t
     assert done.returncode == 0, done.stderr
     for name in (WEIGHTS_FILE, CONFIG_FILE):
         assert (dest / name).read_bytes() == (DEFAULT / name).read_bytes()
-    for flag in ("--workers", "--round-steps"):
-        bad = subprocess.run([*cli, flag, "0"], capture_output=True, text=True)
-        assert bad.returncode == 2 and flag in bad.stderr
+    for flag, value in (("--workers", "0"), ("--round-steps", "0"), ("--v6-view", "100x50")):
+        bad = subprocess.run([*cli, flag, value], capture_output=True, text=True)
+        assert bad.returncode == 2 and flag in bad.stderr, bad.stderr
 
 
 def test_help_names_the_steps():

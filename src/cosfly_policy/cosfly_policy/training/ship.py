@@ -180,13 +180,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    args = build_parser().parse_args(argv)
-    if args.workers < 1:
-        print("cosfly-train ship: error: --workers must be at least 1", file=sys.stderr)
-        return 2
-    if args.round_steps < 1:
-        print("cosfly-train ship: error: --round-steps must be at least 1", file=sys.stderr)
-        return 2
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    for flag, value in (("--workers", args.workers), ("--round-steps", args.round_steps)):
+        if value < 1:
+            parser.error(f"{flag} must be at least 1")
+    if args.v6_view:  # refused now, not after the sft step's half hour
+        from cosfly_policy.runner import parse_view
+
+        try:
+            parse_view(args.v6_view)
+        except ValueError as err:
+            parser.error(f"--v6-view: {err}")
     out = Path(args.out)
     steps = ship_steps(out, Path(args.data), args.workers, args.v6_view, args.round_steps)
     if args.dry_run:
