@@ -214,6 +214,35 @@ def test_a_round_flies_trains_and_resumes(short_suite, tmp_path):
         run(DaggerConfig(head="tokens"), tmp_path / "no-flights")
 
 
+def test_a_round_given_its_checkpoint_replays_the_same_flights_without_training(
+    short_suite, tmp_path
+):
+    """A run's round checkpoints copied into an empty folder rebuild its cache: the same
+    flights (every cached array equal) and the given weights kept, not retrained. That is
+    how a later machine gets a run's decisions back from committed checkpoints alone."""
+    from cosfly_policy.models.cosfly_vla.checkpoint import copy_checkpoint
+    from cosfly_policy.training.dagger import DaggerConfig, run
+
+    suite_path, _ = short_suite
+    cfg = DaggerConfig(suite=str(suite_path), rounds=1, episodes_per_round=1,
+                       steps_per_round=3, batch_size=2, workers=1)  # fmt: skip
+    first, replay = tmp_path / "first", tmp_path / "replay"
+    run(cfg, first)
+    given = copy_checkpoint(first / "round-0" / "checkpoint", replay / "round-0" / "checkpoint")
+    stamp = (given / "model.safetensors").stat().st_mtime_ns
+    assert run(cfg, replay) == given
+    assert (given / "model.safetensors").stat().st_mtime_ns == stamp
+    done = json.loads((replay / "round-0" / "done.json").read_text())
+    assert done["retrained"] is False
+    assert done["samples"] == json.loads((first / "round-0" / "done.json").read_text())["samples"]
+    ours = sorted((replay / "round-0").glob("shard-*/*.npy"))
+    theirs = sorted((first / "round-0").glob("shard-*/*.npy"))
+    assert [p.relative_to(replay) for p in ours] == [p.relative_to(first) for p in theirs]
+    assert ours
+    for a, b in zip(ours, theirs, strict=True):
+        assert np.array_equal(np.load(a), np.load(b)), a.name
+
+
 def test_a_killed_round_resumes_its_training_where_it_stopped(short_suite, tmp_path, monkeypatch):
     """Step checkpoints: a round stopped between saves, rerun, ends with the weights of an
     uninterrupted run; progress saved under another config is refused by name."""

@@ -39,6 +39,7 @@ import torch
 
 from cosfly_policy.models.cosfly_vla.checkpoint import (
     CheckpointError,
+    is_complete,
     load_checkpoint,
     read_checkpoint_doc,
     save_checkpoint,
@@ -588,13 +589,22 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
                          eid, n, holds)  # fmt: skip
         collect_s = time.monotonic() - t0
         cache = SampleCache(out)
-        log.info("round %d: training on %d cached samples", r, len(cache))
-        model = load_checkpoint(ckpt)
-        progress = rdir / "train-progress.pt"
-        stats = train_round(model, cache, cfg, r, progress)
-        save_checkpoint(model, rdir / "checkpoint", round_metadata(f"dagger-{r}", cfg, stats))
-        progress.unlink(missing_ok=True)
-        ckpt = rdir / "checkpoint"
+        trained = rdir / "checkpoint"
+        if is_complete(trained):
+            # Saved before a stop that came ahead of done.json, or copied in to replay a
+            # run's flights (docs/training.md): the round's weights exist, so it flies and
+            # caches but does not train again.
+            log.info("round %d: %d cached samples; %s exists, kept (not retrained)", r,
+                     len(cache), trained)  # fmt: skip
+            stats = {"retrained": False}
+        else:
+            log.info("round %d: training on %d cached samples", r, len(cache))
+            model = load_checkpoint(ckpt)
+            progress = rdir / "train-progress.pt"
+            stats = train_round(model, cache, cfg, r, progress)
+            save_checkpoint(model, trained, round_metadata(f"dagger-{r}", cfg, stats))
+            progress.unlink(missing_ok=True)
+        ckpt = trained
         done.write_text(json.dumps({"round": r, "beta": beta, "samples": len(cache),
                                     "collect_s": round(collect_s, 1), **stats}, indent=1))  # fmt: skip
         log.info("round %d done: %s", r, json.loads(done.read_text()))

@@ -28,7 +28,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from cosfly_policy.models.cosfly_vla.checkpoint import CONFIG_FILE, WEIGHTS_FILE, copy_checkpoint
+from cosfly_policy.models.cosfly_vla.checkpoint import copy_checkpoint, is_complete
 
 log = logging.getLogger("cosfly-train.ship")
 
@@ -46,8 +46,7 @@ class Step:
     marker: Path | None = None  # a file written after the output, where the step has one
 
     def done(self) -> bool:
-        written = all((self.output / name).exists() for name in (WEIGHTS_FILE, CONFIG_FILE))
-        return written and (self.marker is None or self.marker.exists())
+        return is_complete(self.output) and (self.marker is None or self.marker.exists())
 
     def command(self) -> str:
         return shlex.join(("cosfly-train", *self.argv))

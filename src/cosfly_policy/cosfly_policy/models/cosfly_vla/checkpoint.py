@@ -89,6 +89,12 @@ def copy_checkpoint(source: str | Path, dest: str | Path) -> Path:
     return dest
 
 
+def is_complete(path: str | Path) -> bool:
+    """Both files are there: a checkpoint folder written here is finished (its config is
+    written last), so a resume may trust it."""
+    return all((Path(path) / name).is_file() for name in (WEIGHTS_FILE, CONFIG_FILE))
+
+
 def _directory(path: str | Path) -> Path:
     path = Path(path)
     if path.is_file() and path.name in (WEIGHTS_FILE, CONFIG_FILE):
