@@ -221,6 +221,7 @@ def test_a_round_given_its_checkpoint_replays_the_same_flights_without_training(
     flights (every cached array equal) and the given weights kept, not retrained. That is
     how a later machine gets a run's decisions back from committed checkpoints alone."""
     from cosfly_policy.models.cosfly_vla.checkpoint import copy_checkpoint
+    from cosfly_policy.training.cache_digest import differing_rounds, run_digest
     from cosfly_policy.training.dagger import DaggerConfig, run
 
     suite_path, _ = short_suite
@@ -241,6 +242,12 @@ def test_a_round_given_its_checkpoint_replays_the_same_flights_without_training(
     assert ours
     for a, b in zip(ours, theirs, strict=True):
         assert np.array_equal(np.load(a), np.load(b)), a.name
+    # What a later machine checks its replay against: the committed digest of the run.
+    committed = run_digest(first)
+    assert committed["round-0"]["samples"] == done["samples"]
+    assert differing_rounds(run_digest(replay), committed) == []
+    np.save(ours[0], np.load(ours[0]) + 1)
+    assert differing_rounds(run_digest(replay), committed) == ["round-0"]
 
 
 def test_a_killed_round_resumes_its_training_where_it_stopped(short_suite, tmp_path, monkeypatch):
