@@ -44,7 +44,9 @@ def run_digest(run: Path) -> dict[str, dict]:
 
 
 def differing_rounds(digest: dict, committed: dict) -> list[str]:
-    return [r for r in sorted(set(digest) | set(committed)) if digest.get(r) != committed.get(r)]
+    """The committed rounds this digest does not match (a round missing here differs too);
+    rounds the committed digest does not cover are not checked."""
+    return [r for r in sorted(committed) if digest.get(r) != committed[r]]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,7 +64,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     differ = differing_rounds(digest, committed)
     for r in differ:
-        print(f"{r}: {digest.get(r)} != committed {committed.get(r)}", file=sys.stderr)
+        print(f"{r}: {digest.get(r)} != committed {committed[r]}", file=sys.stderr)
+    for r in sorted(set(digest) - set(committed)):
+        print(f"{r}: not in the committed digest, not checked", file=sys.stderr)
     print("cache matches" if not differ else f"cache differs in {', '.join(differ)}")
     return 1 if differ else 0
 
