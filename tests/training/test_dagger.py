@@ -236,17 +236,12 @@ def test_a_round_given_its_checkpoint_replays_the_same_flights_without_training(
     done = json.loads((replay / "round-0" / "done.json").read_text())
     assert done["retrained"] is False
     assert done["samples"] == json.loads((first / "round-0" / "done.json").read_text())["samples"]
-    ours = sorted((replay / "round-0").glob("shard-*/*.npy"))
-    theirs = sorted((first / "round-0").glob("shard-*/*.npy"))
-    assert [p.relative_to(replay) for p in ours] == [p.relative_to(first) for p in theirs]
-    assert ours
-    for a, b in zip(ours, theirs, strict=True):
-        assert np.array_equal(np.load(a), np.load(b)), a.name
-    # What a later machine checks its replay against: the committed digest of the run.
+    # Every cached file equal, by the digest a later machine checks its replay against.
     committed = run_digest(first)
-    assert committed["round-0"]["samples"] == done["samples"]
+    assert committed["round-0"]["samples"] == done["samples"] > 0
     assert differing_rounds(run_digest(replay), committed) == []
-    np.save(ours[0], np.load(ours[0]) + 1)
+    chunk = next((replay / "round-0").glob("shard-*/chunk.npy"))
+    np.save(chunk, np.load(chunk) + 1)
     assert differing_rounds(run_digest(replay), committed) == ["round-0"]
 
 
