@@ -247,8 +247,10 @@ def test_a_round_given_its_checkpoint_replays_the_same_flights_without_training(
 
 def test_a_killed_round_resumes_its_training_where_it_stopped(short_suite, tmp_path, monkeypatch):
     """Step checkpoints: a round stopped between saves, rerun, ends with the weights of an
-    uninterrupted run; progress saved under another config is refused by name."""
+    uninterrupted run, also when its progress was packed into small files and rebuilt;
+    progress saved under another config is refused by name."""
     import cosfly_policy.training.dagger as dagger
+    from cosfly_policy.training import progress_pack
 
     suite_path, _ = short_suite
     flights = dagger.DaggerConfig(suite=str(suite_path), rounds=1, episodes_per_round=1,
@@ -276,6 +278,11 @@ def test_a_killed_round_resumes_its_training_where_it_stopped(short_suite, tmp_p
     with pytest.raises(KeyboardInterrupt):
         dagger.train_round(dagger.load_checkpoint(start), cache, cfg, 1, progress)
     assert progress.exists()
+    # Carried to another machine as small files (a session's end) and rebuilt there.
+    packed = progress_pack.pack(progress, tmp_path / "packed", max_mb=4)
+    assert len(packed) > 6 and all(f.stat().st_size <= 4e6 for f in packed)
+    progress.unlink()
+    progress_pack.unpack(tmp_path / "packed", progress)
     monkeypatch.setattr(cache, "batch", batches)
     with pytest.raises(ValueError, match="train-progress.pt.*different config"):
         dagger.train_round(dagger.load_checkpoint(start), cache, replace(cfg, lr=1e-3), 1, progress)
