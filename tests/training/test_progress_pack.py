@@ -52,11 +52,12 @@ def test_a_pack_with_a_missing_part_or_an_oversized_tensor_is_refused(tmp_path):
     _progress(tmp_path / "train-progress.pt")
     with pytest.raises(ValueError, match="above 0.01 MB"):  # one 64 kB weight cannot split
         progress_pack.pack(tmp_path / "train-progress.pt", tmp_path / "small", max_mb=0.01)
+    assert not (tmp_path / "small").exists()  # refused before anything is written
     progress_pack.pack(tmp_path / "train-progress.pt", tmp_path / "packed", max_mb=0.07)
     next((tmp_path / "packed").glob("opt-state-*.safetensors")).unlink()
     with pytest.raises(ValueError, match="not a packed training progress"):
         progress_pack.unpack(tmp_path / "packed", tmp_path / "rebuilt.pt")
     assert not (tmp_path / "rebuilt.pt").exists()
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="unreadable training progress"):
-        (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
         progress_pack.pack(tmp_path / "junk.pt", tmp_path / "junk")

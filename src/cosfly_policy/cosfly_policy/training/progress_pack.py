@@ -39,8 +39,10 @@ def pack(progress: Path, folder: Path, max_mb: float = 19.0) -> list[Path]:
         "model": dict(saved["model"]),
         "opt-state": {
             f"{i}/{name}": t for i, state in opt["state"].items() for name, t in state.items()
-        },  # fmt: skip
+        },
     }
+    limit = max_mb * 1e6
+    chunks = {group: _split(tensors[group], limit) for group in GROUPS}  # refused before writing
     folder.mkdir(parents=True, exist_ok=True)
     for old in folder.glob("*.safetensors"):
         old.unlink()
@@ -48,7 +50,7 @@ def pack(progress: Path, folder: Path, max_mb: float = 19.0) -> list[Path]:
     written = []
     for group in GROUPS:
         parts[group] = []
-        for i, chunk in enumerate(_split(tensors[group], max_mb * 1e6)):
+        for i, chunk in enumerate(chunks[group]):
             path = folder / f"{group}-{i:02d}.safetensors"
             save_file({k: t.contiguous() for k, t in chunk.items()}, path)
             parts[group].append(path.name)
@@ -64,9 +66,6 @@ def pack(progress: Path, folder: Path, max_mb: float = 19.0) -> list[Path]:
     }
     (folder / INDEX).write_text(json.dumps(index, indent=1))
     written.append(folder / INDEX)
-    too_big = [p for p in written if p.stat().st_size > max_mb * 1e6]
-    if too_big:  # one tensor alone above the limit cannot be split here
-        raise ValueError(f"{folder}: {', '.join(p.name for p in too_big)} above {max_mb} MB")
     return written
 
 
@@ -109,6 +108,8 @@ def _split(tensors: dict[str, torch.Tensor], limit: float) -> list[dict[str, tor
     size = 0
     for name, t in tensors.items():
         nbytes = t.numel() * t.element_size()
+        if nbytes > limit:  # a part holds whole tensors; one alone above the limit cannot split
+            raise ValueError(f"{name}: {nbytes / 1e6:.2f} MB, above {limit / 1e6} MB")
         if chunks[-1] and size + nbytes > limit:
             chunks.append({})
             size = 0
