@@ -158,8 +158,8 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__.split("\n\n")[0]
         + " Resumable: rerun it to continue; finished steps are skipped.",
         epilog="Steps: sft (cosfly-train all), v6, rounds, fit (cosfly-train dagger). "
-        "On 2 cores: the v12 chain's steps about 2 h 55 min; with --v6-view 160x90 "
-        "--round-steps 400, 2 h 20 min as one command (docs/training.md).",
+        "On 2 free cores, as one command: the defaults 2 h 14 min, --v6-view 160x90 "
+        "--round-steps 400 2 h 20 min (docs/training.md).",
     )
     p.add_argument("--out", default="runs/ship", help="run folder (default: %(default)s)")
     p.add_argument(
