@@ -404,3 +404,57 @@ def test_keep_residual_starts_from_the_inits_residual_of_the_same_layout():
         )
     with pytest.raises(ValueError, match="label_scale 4.0, this run has 1.0"):
         init_model(shipped_path, DaggerConfig(keep_residual=True))
+
+
+def test_a_cache_relabelled_offline_gets_the_teachers_answers_without_flying(short_suite, tmp_path):
+    """relabel.py: with the run's own teacher settings every stored label comes back (the
+    scene is put back as it was at each decision); with other settings the labels are that
+    teacher's and the model-space chunks follow them; a run it cannot relabel is refused."""
+    from cosfly_policy.models.cosfly_vla.checkpoint import read_checkpoint_config
+    from cosfly_policy.training.dagger import DaggerConfig, SampleCache, run
+    from cosfly_policy.training.relabel import relabel
+
+    suite_path, _ = short_suite
+    cfg = DaggerConfig(suite=str(suite_path), rounds=1, episodes_per_round=1, steps_per_round=1,
+                       batch_size=2, workers=1, teacher="correction", view="160x90")  # fmt: skip
+    src = tmp_path / "run"
+    run(cfg, src)
+    stored = SampleCache(src)
+    n = len(stored)
+    assert n > 0
+
+    same = relabel(src, tmp_path / "same", [])
+    assert same == {"shards": 1, "decisions": n, "changed": 0, "kept": 0}
+    again = SampleCache(tmp_path / "same")
+    for key in ("raw_expert", "chunk", "frames", "raw_prior"):
+        np.testing.assert_array_equal(again.shards[0][0][key], stored.shards[0][0][key])
+    assert relabel(src, tmp_path / "same", []) == same  # finished shards are skipped
+
+    # No offset below 1 m of altitude is clear, so this teacher answers the prior's chunk.
+    low = relabel(src, tmp_path / "low", ["max_altitude=1.0"])
+    assert low["kept"] == 0
+    arrays = SampleCache(tmp_path / "low").shards[0][0]
+    np.testing.assert_allclose(arrays["raw_expert"], arrays["raw_prior"], atol=1e-5)
+    moved = ~np.isclose(stored.shards[0][0]["raw_expert"], arrays["raw_prior"], atol=1e-4)
+    assert low["changed"] == int(moved.any(axis=(1, 2)).sum())
+    # A teacher paid to move (a negative price per metre of offset) moves every decision
+    # it can; the stored chunk is what a retrain rebuilds from the new wire labels.
+    far = relabel(src, tmp_path / "far", ["w_offset=-1.0"])
+    assert far["changed"] > 0 and far["kept"] == 0
+    config = read_checkpoint_config(src / "round-init")[0]
+    arrays = SampleCache(tmp_path / "far").shards[0][0]
+    rebuilt = SampleCache(tmp_path / "far", model_config=config).batch(list(range(n)))[1]
+    np.testing.assert_allclose(rebuilt.chunk.numpy(), arrays["chunk"], atol=1e-5)
+    assert not np.allclose(arrays["chunk"], stored.shards[0][0]["chunk"])
+    assert json.loads((tmp_path / "low" / "dagger_config.json").read_text())[
+        "teacher_overrides"
+    ] == ["max_altitude=1.0"]
+
+    with pytest.raises(ValueError, match="relabelled with"):
+        relabel(src, tmp_path / "low", ["clearance_m=0.5"])
+    with pytest.raises(ValueError, match="CorrectionConfig field"):
+        relabel(src, tmp_path / "bad", ["no_such_field=1"])
+    expert_run = tmp_path / "expert"
+    run(replace(cfg, teacher="expert"), expert_run)
+    with pytest.raises(ValueError, match="not the correction teacher"):
+        relabel(expert_run, tmp_path / "bad2", [])

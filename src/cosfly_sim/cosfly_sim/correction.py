@@ -22,6 +22,7 @@ import numpy as np
 
 from .expert import TARGET_Z, ExpertPlanner
 from .limits import STEP_DT, UAV_LIMITS, UavLimits
+from .overrides import apply_overrides
 from .pedestrians import HEAD_Z
 
 
@@ -36,6 +37,11 @@ class CorrectionConfig:
     max_altitude: float = 24.0
     ramp: tuple[float, ...] = (0.6, 0.4)  # how the offset is spread over the first steps
     motion_s: float = 1.0  # the target's velocity from its last this-many seconds
+
+    def with_overrides(self, items) -> CorrectionConfig:
+        """A copy with ``FIELD=VALUE`` strings applied to its scalar fields (the offset
+        grids stay); ValueError names a field or value that does not parse."""
+        return apply_overrides(self, items)
 
 
 class ChunkCorrector:

@@ -308,6 +308,18 @@ class TrackingEnv:
         t_now = max(self.frame_index - 1, 0) * FRAME_DT
         return self.corrector.correct(chunk, self.uav_pose, t_now)
 
+    def restore_scene(self, stamp: float, pose: np.ndarray) -> None:
+        """Put the target, the distractors and the UAV's body where they were when the
+        frame at ``stamp`` was produced with the UAV at ``pose`` (the walkers are functions
+        of time), so that ray tests after reset() answer as they did in the episode: how a
+        cached decision is labelled again without flying it."""
+        if self.spec is None:
+            raise RuntimeError("reset() before restore_scene()")
+        self.target.update(stamp)
+        for ped in self.distractors:
+            ped.update(stamp)
+        self.uav.place(np.asarray(pose, np.float64)[:3])
+
     def expert_path(self) -> np.ndarray:
         """(F, 4) UAV poses of the expert rollout, one per planned frame."""
         if self.spec is None:

@@ -37,12 +37,12 @@ the target's estimated position, which the model reads as features (processing.p
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 
 import numpy as np
 from cosfly_sim.limits import ACTION_HORIZON, STEP_DT, UAV_LIMITS, wrap_angle
+from cosfly_sim.overrides import apply_overrides
 
 from cosfly_policy.interface import Prediction, Window
 from cosfly_policy.policies import scene_cues
@@ -83,23 +83,7 @@ class PursuitConfig:
     def with_overrides(self, items) -> PursuitConfig:
         """A copy with ``FIELD=VALUE`` strings applied (command lines, run configs);
         ValueError names a field that does not exist or a value that does not parse."""
-        changes = {}
-        fields = {f.name for f in dataclasses.fields(self)}
-        for item in items:
-            key, sep, value = item.strip().partition("=")
-            if key not in fields or not sep:
-                raise ValueError(f"{item!r}: expected FIELD=VALUE with a PursuitConfig field")
-            kind = type(getattr(self, key))
-            if kind is bool:
-                if value.lower() not in ("1", "true", "yes", "0", "false", "no"):
-                    raise ValueError(f"{item!r}: {key} takes true or false")
-                changes[key] = value.lower() in ("1", "true", "yes")
-            else:
-                try:
-                    changes[key] = kind(value)
-                except ValueError:
-                    raise ValueError(f"{item!r}: {key} takes a {kind.__name__}") from None
-        return dataclasses.replace(self, **changes)
+        return apply_overrides(self, items)
 
 
 class PursuitPrior:

@@ -256,23 +256,32 @@ class SampleCache:
         return inputs, targets
 
     def _rebuild(self, picks) -> tuple[torch.Tensor, torch.Tensor]:
-        from cosfly_policy.interface import Window
-        from cosfly_policy.models.cosfly_vla.processing import PriorInputs, state_features
+        from cosfly_policy.models.cosfly_vla.processing import state_features
 
         cfg = self.model_config
         states, chunks = [], []
         for i, j in picks:
             a = self.shards[i][0]
-            t = np.asarray(a["raw_target"][j], np.float64)
-            prior = PriorInputs(np.asarray(a["raw_prior"][j], np.float64), t[0:2], t[2:4],
-                                float(t[4]), bool(t[5]))  # fmt: skip
-            window = Window(frames=np.zeros(0), prompt="", poses=np.asarray(a["raw_poses"][j]),
-                            boxes=np.asarray(a["raw_boxes"][j]),
-                            visible=np.asarray(a["raw_visible"][j]) > 0.5)  # fmt: skip
+            window, prior = wire_record(a, j)
             states.append(state_features(window, cfg.scales, cfg.processing, prior))
             chunks.append(chunk_to_model(a["raw_expert"][j], window.poses[-1], cfg.processing,
-                                         prior, ActionNormaliser(cfg.scales.as_tuple())))  # fmt: skip
+                                         prior, base_normaliser(cfg)))  # fmt: skip
         return torch.from_numpy(np.stack(states)), torch.stack(chunks).float()
+
+
+def wire_record(arrays: dict[str, np.ndarray], j: int):
+    """Sample ``j``'s history window (no pixels) and prior inputs from a shard's wire
+    records (RAW_ARRAYS): what a label in model units is computed from."""
+    from cosfly_policy.interface import Window
+    from cosfly_policy.models.cosfly_vla.processing import PriorInputs
+
+    t = np.asarray(arrays["raw_target"][j], np.float64)
+    prior = PriorInputs(np.asarray(arrays["raw_prior"][j], np.float64), t[0:2], t[2:4],
+                        float(t[4]), bool(t[5]))  # fmt: skip
+    window = Window(frames=np.zeros(0), prompt="", poses=np.asarray(arrays["raw_poses"][j]),
+                    boxes=np.asarray(arrays["raw_boxes"][j]),
+                    visible=np.asarray(arrays["raw_visible"][j]) > 0.5)  # fmt: skip
+    return window, prior
 
 
 # --- rounds ------------------------------------------------------------------------------

@@ -1,0 +1,188 @@
+"""``python -m cosfly_policy.training.relabel``: a DAgger run's cached decisions labelled
+again by the correction teacher with other settings, without flying them.
+
+The correction teacher (cosfly_sim/correction.py) answers from the UAV's pose, the prior's
+chunk, the episode's map and where the walkers are at the decision's time, and all of it is
+either in a shard's wire records (RAW_ARRAYS) or a function of the episode and the time.
+So a cache can be relabelled offline: each episode is reset pixel-free, the scene is put
+back as it was at each decision (``TrackingEnv.restore_scene``), and the teacher is asked
+twice, with the run's own settings and with the new ones. Where the first answer is not
+the stored label (a decision whose time is not its row's, e.g. after a skipped hold) the
+row keeps its stored label and is counted, never guessed. The output is a run folder of
+the same layout (unchanged arrays hard-linked, new ``raw_expert`` and ``chunk``) that
+``cosfly-train dagger --cache-from`` trains on, about a minute per round of 80 episodes
+on one core instead of a round's flights and rendering.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import re
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cosfly_policy.models.cosfly_vla.checkpoint import read_checkpoint_config
+from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
+from cosfly_policy.models.cosfly_vla.processing import chunk_to_model
+from cosfly_policy.training.dagger import RAW_ARRAYS, base_normaliser, wire_record
+
+log = logging.getLogger("cosfly.relabel")
+
+SHARD_NAME = re.compile(r"shard-\d+-(?P<episode>.+)$")
+RELABELLED = ("raw_expert.npy", "chunk.npy")
+
+
+def decision_stamp(row: int) -> float:
+    """The time of the newest frame when the row-th decision of an episode was made
+    (reset produces one step's frames, each decision follows one more step's)."""
+    from cosfly_sim.limits import FRAME_DT, FRAMES_PER_STEP
+
+    return (FRAMES_PER_STEP * (row + 1) - 1) * FRAME_DT
+
+
+def run_config(run: Path) -> CosFlyVLAConfig:
+    """The model config whose processing the run's stored chunks were made with."""
+    for name in ("round-init", "round-0/checkpoint"):
+        if (run / name / "config.json").exists():
+            return read_checkpoint_config(run / name)[0]
+    raise ValueError(f"{run}: no round-init/ or round-0/checkpoint/ to read the run's config from")
+
+
+def run_episodes(run_cfg: dict) -> dict:
+    """The episodes a run flew, by id (its suites, names or files, as ``dagger`` reads them)."""
+    from cosfly_sim.suites import load_suite
+
+    names = [name for name in run_cfg.get("suite", "").split(",") if name]
+    return {spec.episode_id: spec for name in names for spec in load_suite(name).episodes}
+
+
+def relabel_shard(
+    env, shard: Path, out: Path, spec, source, variant, config: CosFlyVLAConfig
+) -> dict:
+    """Write ``out`` as ``shard`` with the variant teacher's labels; the shard's counts."""
+    from cosfly_sim.correction import ChunkCorrector
+
+    arrays = {k: np.load(shard / f"{k}.npy") for k in RAW_ARRAYS}
+    chunk = np.load(shard / "chunk.npy")
+    env.reset(spec)
+    own, new = ChunkCorrector(env.expert, source), ChunkCorrector(env.expert, variant)
+    labels = arrays["raw_expert"].copy()
+    counts = {"decisions": len(labels), "changed": 0, "kept": 0}
+    for j in range(len(labels)):
+        pose = arrays["raw_poses"][j][-1].astype(np.float64)
+        prior = arrays["raw_prior"][j].astype(np.float64)
+        stamp = decision_stamp(j)
+        env.restore_scene(stamp, pose)
+        if not np.allclose(own.correct(prior, pose, stamp), labels[j], atol=1e-4):
+            counts["kept"] += 1  # not this row's time: the stored label stays
+            continue
+        label = new.correct(prior, pose, stamp).astype(labels.dtype)
+        if not np.allclose(label, labels[j], atol=1e-4):  # the same answer, float32-stored
+            counts["changed"] += 1
+            labels[j] = label
+            window, prior_inputs = wire_record(arrays, j)
+            chunk[j] = chunk_to_model(label, window.poses[-1], config.processing, prior_inputs,
+                                      base_normaliser(config)).numpy()  # fmt: skip
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for path in shard.iterdir():
+        if path.name not in RELABELLED:
+            os.link(path, tmp / path.name)
+    np.save(tmp / "raw_expert.npy", labels)
+    np.save(tmp / "chunk.npy", chunk)
+    tmp.rename(out)  # a shard exists only once complete
+    return counts
+
+
+def relabel(src: Path, dst: Path, overrides: list[str], limit: int = 0) -> dict:
+    """Every shard of run ``src`` relabelled into ``dst`` (resumable: finished shards are
+    skipped); the totals, also written to ``dst/relabel.json``."""
+    from cosfly_sim.correction import CorrectionConfig
+    from cosfly_sim.env import TrackingEnv
+
+    source = CorrectionConfig()
+    variant = source.with_overrides(overrides)
+    if not (src / "dagger_config.json").exists():
+        raise ValueError(f"{src}: not a cosfly-train dagger run (no dagger_config.json)")
+    run_cfg = json.loads((src / "dagger_config.json").read_text())
+    if run_cfg.get("teacher") != "correction":
+        raise ValueError(
+            f"{src}: labelled by {run_cfg.get('teacher')!r}, not the correction teacher"
+        )
+    config = run_config(src)
+    episodes = run_episodes(run_cfg)
+    shards = sorted(p for p in src.glob("round-*/shard-*") if not p.name.endswith(".tmp"))
+    if not shards:
+        raise ValueError(f"{src}: no cached decisions (round-*/shard-*)")
+    shards = shards[:limit] if limit else shards
+    dst.mkdir(parents=True, exist_ok=True)
+    record = dst / "relabel.json"
+    previous = json.loads(record.read_text()) if record.exists() else {}
+    if previous and previous.get("overrides") != overrides:
+        raise ValueError(f"{dst}: relabelled with {previous.get('overrides')}, not {overrides}")
+    totals = previous.get("totals", {"shards": 0, "decisions": 0, "changed": 0, "kept": 0})
+    env = TrackingEnv(render=False)
+    t0 = time.monotonic()
+    try:
+        for i, shard in enumerate(shards, 1):
+            out = dst / shard.parent.name / shard.name
+            if out.exists():
+                continue
+            match = SHARD_NAME.match(shard.name)
+            if match is None or match["episode"] not in episodes:
+                raise ValueError(
+                    f"{shard}: no episode of the run's suites {run_cfg.get('suite')!r}"
+                )
+            out.parent.mkdir(exist_ok=True)
+            spec = episodes[match["episode"]]
+            counts = relabel_shard(env, shard, out, spec, source, variant, config)
+            totals = {"shards": totals["shards"] + 1} | {
+                k: totals[k] + counts[k] for k in ("decisions", "changed", "kept")
+            }
+            record.write_text(json.dumps({"source": str(src), "overrides": overrides,
+                                          "totals": totals}, indent=1))  # fmt: skip
+            log.info("[%d/%d] %s: %d of %d labels changed, %d kept (%.0f s)", i, len(shards),
+                     shard.name, counts["changed"], counts["decisions"], counts["kept"],
+                     time.monotonic() - t0)  # fmt: skip
+    finally:
+        env.close()
+    (dst / "dagger_config.json").write_text(
+        json.dumps(run_cfg | {"teacher": "correction", "teacher_overrides": overrides}, indent=1)
+    )
+    return totals
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    p = argparse.ArgumentParser(
+        prog="python -m cosfly_policy.training.relabel",
+        description=__doc__.split("\n\n")[0],
+        epilog="e.g. --set clearance_m=0.5 --set w_offset=0.01; then cosfly-train dagger "
+        "--cache-from DST ... to train on the new labels.",
+    )
+    p.add_argument(
+        "src", type=Path, help="a cosfly-train dagger run labelled by the correction teacher"
+    )
+    p.add_argument("dst", type=Path, help="the relabelled run folder (resumes where it stopped)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="a CorrectionConfig scalar field (cosfly_sim/correction.py); repeatable")  # fmt: skip
+    p.add_argument("--limit", type=int, default=0, help="only the first N shards (0: all)")
+    args = p.parse_args(argv)
+    try:
+        totals = relabel(args.src, args.dst, args.set, args.limit)
+    except ValueError as err:
+        p.error(str(err))
+    print(json.dumps(totals))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
