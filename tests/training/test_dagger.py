@@ -450,6 +450,8 @@ def test_a_cache_relabelled_offline_gets_the_teachers_answers_without_flying(sho
         "teacher_overrides"
     ] == ["max_altitude=1.0"]
 
+    # A relabelled run is relabelled from its own settings: asked again with them, nothing moves.
+    assert relabel(tmp_path / "far", tmp_path / "far-again", [])["changed"] == 0
     with pytest.raises(ValueError, match="relabelled with"):
         relabel(src, tmp_path / "low", ["clearance_m=0.5"])
     with pytest.raises(ValueError, match="CorrectionConfig field"):

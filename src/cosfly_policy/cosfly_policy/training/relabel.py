@@ -10,8 +10,8 @@ twice, with the run's own settings and with the new ones. Where the first answer
 the stored label (a decision whose time is not its row's, e.g. after a skipped hold) the
 row keeps its stored label and is counted, never guessed. The output is a run folder of
 the same layout (unchanged arrays hard-linked, new ``raw_expert`` and ``chunk``) that
-``cosfly-train dagger --cache-from`` trains on, about a minute per round of 80 episodes
-on one core instead of a round's flights and rendering.
+``cosfly-train dagger --cache-from`` trains on, with no rendering and no policy forward
+pass (ray tests only).
 """
 
 from __future__ import annotations
@@ -47,11 +47,11 @@ def decision_stamp(row: int) -> float:
     return (FRAMES_PER_STEP * (row + 1) - 1) * FRAME_DT
 
 
-def run_config(run: Path) -> CosFlyVLAConfig:
-    """The model config whose processing the run's stored chunks were made with."""
+def run_config(run: Path) -> tuple[Path, CosFlyVLAConfig]:
+    """The checkpoint whose processing config the run's stored chunks were made with."""
     for name in ("round-init", "round-0/checkpoint"):
         if (run / name / "config.json").exists():
-            return read_checkpoint_config(run / name)[0]
+            return run / name, read_checkpoint_config(run / name)[0]
     raise ValueError(f"{run}: no round-init/ or round-0/checkpoint/ to read the run's config from")
 
 
@@ -108,8 +108,6 @@ def relabel(src: Path, dst: Path, overrides: list[str], limit: int = 0) -> dict:
     from cosfly_sim.correction import CorrectionConfig
     from cosfly_sim.env import TrackingEnv
 
-    source = CorrectionConfig()
-    variant = source.with_overrides(overrides)
     if not (src / "dagger_config.json").exists():
         raise ValueError(f"{src}: not a cosfly-train dagger run (no dagger_config.json)")
     run_cfg = json.loads((src / "dagger_config.json").read_text())
@@ -117,13 +115,21 @@ def relabel(src: Path, dst: Path, overrides: list[str], limit: int = 0) -> dict:
         raise ValueError(
             f"{src}: labelled by {run_cfg.get('teacher')!r}, not the correction teacher"
         )
-    config = run_config(src)
+    # The run's own settings (a relabelled run records its overrides), then the new ones.
+    own_overrides = run_cfg.get("teacher_overrides", [])
+    source = CorrectionConfig().with_overrides(own_overrides)
+    variant = source.with_overrides(overrides)
+    config_dir, config = run_config(src)
     episodes = run_episodes(run_cfg)
     shards = sorted(p for p in src.glob("round-*/shard-*") if not p.name.endswith(".tmp"))
     if not shards:
         raise ValueError(f"{src}: no cached decisions (round-*/shard-*)")
     shards = shards[:limit] if limit else shards
     dst.mkdir(parents=True, exist_ok=True)
+    if not (dst / "round-init").exists():  # so that a relabelled run can be relabelled again
+        (dst / "round-init").mkdir()
+        for path in config_dir.iterdir():
+            os.link(path, dst / "round-init" / path.name)
     record = dst / "relabel.json"
     previous = json.loads(record.read_text()) if record.exists() else {}
     if previous and previous.get("overrides") != overrides:
@@ -155,7 +161,10 @@ def relabel(src: Path, dst: Path, overrides: list[str], limit: int = 0) -> dict:
     finally:
         env.close()
     (dst / "dagger_config.json").write_text(
-        json.dumps(run_cfg | {"teacher": "correction", "teacher_overrides": overrides}, indent=1)
+        json.dumps(
+            run_cfg | {"teacher": "correction", "teacher_overrides": own_overrides + overrides},
+            indent=1,
+        )
     )
     return totals
 
