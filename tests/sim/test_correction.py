@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from cosfly_sim.correction import ChunkCorrector
+from cosfly_sim.correction import ChunkCorrector, CorrectionConfig
 from cosfly_sim.limits import FRAME_DT, UAV_LIMITS
 
 
@@ -67,6 +67,44 @@ def test_flying_the_correction_keeps_the_target_in_sight_where_the_prior_loses_i
     assert not taught["collision"]
 
 
+def test_keeping_the_prior_path_leaves_only_the_moves_that_buy_line_of_sight(
+    suburb_episode,
+):
+    from cosfly_policy.policies.pursuit import PursuitPolicy
+    from cosfly_policy.runner import ClosedLoopRunner
+    from cosfly_policy.training.relabel import decision_stamp
+
+    variant = CorrectionConfig().with_overrides(["keep_prior_path=true"])
+    runner = ClosedLoopRunner(render=False, correction=variant)
+    try:
+        run = runner.fly(PursuitPolicy(), suburb_episode, label=True, teacher="correction",
+                         keep=True)  # fmt: skip
+        env = runner.env
+        default = ChunkCorrector(env.expert)
+        others = np.arange(len(default.offsets)) != default.zero
+        clearance_moves = 0
+        for j, d in enumerate(run.decisions):
+            prior = d.prediction.chunk.astype(np.float64)
+            pose, stamp = d.window.poses[-1].astype(np.float64), decision_stamp(j)
+            env.restore_scene(stamp, pose)
+            # The runner's setting reached the teacher that labelled the flight.
+            np.testing.assert_allclose(
+                env.corrector.correct(prior, pose, stamp), d.expert_chunk, atol=1e-9
+            )
+            own, base = env.corrector.scores(prior, pose, stamp), default.scores(prior, pose, stamp)
+            np.testing.assert_array_equal(own[others], base[others])  # only the prior's path
+            assert np.isfinite(own[default.zero])
+            best = int(np.argmax(own))
+            assert best == default.zero or own[best] > own[default.zero]  # moves buy sight
+            stays = np.allclose(d.expert_chunk, prior)
+            clearance_moves += int(
+                stays and not np.allclose(default.correct(prior, pose, stamp), prior)
+            )
+        assert clearance_moves > 0  # the default teacher moves off this unclear path, it stays
+    finally:
+        runner.close()
+
+
 def test_an_unknown_teacher_is_refused(suburb_episode):
     from cosfly_policy.policies.pursuit import PursuitPolicy
     from cosfly_policy.runner import ClosedLoopRunner
@@ -75,5 +113,66 @@ def test_an_unknown_teacher_is_refused(suburb_episode):
     try:
         with pytest.raises(ValueError, match="teacher"):
             runner.fly(PursuitPolicy(), suburb_episode, label=True, teacher="oracle")
+    finally:
+        runner.close()
+
+
+def test_teacher_overrides_parse_tuples_and_name_the_bad_field():
+    cfg = CorrectionConfig().with_overrides(["step_weights=1,0.5", "keep_prior_path=yes"])
+    assert cfg.step_weights == (1.0, 0.5) and cfg.keep_prior_path
+    assert CorrectionConfig().step_weights == (1.0, 0.7, 0.5, 0.3)
+    for bad in ("vertical_m=2,up", "keep_prior_path=maybe", "horizon=8"):
+        with pytest.raises(ValueError, match=bad.split("=")[0]):
+            CorrectionConfig().with_overrides([bad])
+    with pytest.raises(ValueError, match="zero offset"):
+        ChunkCorrector(None, CorrectionConfig(lateral_m=(-3.0, 3.0), keep_prior_path=True))
+
+
+def test_the_teacher_variants_aim_at_the_target_see_its_true_route_and_its_view(
+    suburb_episode,
+):
+    from cosfly_policy.policies.pursuit import PursuitPolicy
+    from cosfly_policy.runner import ClosedLoopRunner
+    from cosfly_policy.training.relabel import decision_stamp
+    from cosfly_sim.expert import TARGET_Z
+    from cosfly_sim.limits import STEP_DT, wrap_angle
+
+    runner = ClosedLoopRunner(render=False)
+    try:
+        run = runner.fly(PursuitPolicy(), suburb_episode, keep=True)
+        env, d = runner.env, run.decisions[10]
+        pose, t = d.window.poses[-1].astype(np.float64), decision_stamp(10)
+        prior = d.prediction.chunk.astype(np.float64)
+        planner = env.expert
+        # true_future: where the target will really be, not its straight-line forecast.
+        future = ChunkCorrector(planner, CorrectionConfig(true_future=True)).target_forecast(t)
+        for j, xy in enumerate(future, 1):
+            np.testing.assert_allclose(xy, planner.target_xy(t + j * STEP_DT))
+        # aim_yaw: each step faces the forecast target from where it ends, rate-limited.
+        aimer = ChunkCorrector(planner, CorrectionConfig(aim_yaw=True))
+        out = aimer.correct(prior, pose, t)
+        np.testing.assert_array_equal(
+            out[:, :3], ChunkCorrector(planner).correct(prior, pose, t)[:, :3]
+        )
+        ends = pose[:3] + np.cumsum(out[:, :3], axis=0)
+        targets = aimer.target_forecast(t, len(out))
+        yaw = pose[3] + np.cumsum(out[:, 3])
+        most = UAV_LIMITS.max_step_yaw
+        assert np.all(np.abs(out[:, 3]) <= most + 1e-9)
+        for j in range(len(out)):
+            bearing = np.arctan2(*(targets[j] - ends[j, :2])[::-1])
+            if abs(out[j, 3]) < most - 1e-9:  # not rate-limited: it faces the target
+                assert abs(wrap_angle(bearing - yaw[j])) < 1e-6
+        # in_view: straight above the target it is out of the tilted camera's view.
+        viewer = ChunkCorrector(planner, CorrectionConfig(in_view=True))
+        tgt = planner.target_xy(t)[None]
+        k = planner.k
+        standoff = 20.0
+        good = np.array(
+            [[[tgt[0, 0] - standoff, tgt[0, 1], TARGET_Z + standoff * np.tan(k.pitch)]]]
+        )
+        above = np.array([[[tgt[0, 0] + 0.5, tgt[0, 1], 20.0]]])
+        assert viewer.in_vertical_view(good, tgt).all()
+        assert not viewer.in_vertical_view(above, tgt).any()
     finally:
         runner.close()

@@ -446,6 +446,11 @@ def test_a_cache_relabelled_offline_gets_the_teachers_answers_without_flying(sho
     rebuilt = SampleCache(tmp_path / "far", model_config=config).batch(list(range(n)))[1]
     np.testing.assert_allclose(rebuilt.chunk.numpy(), arrays["chunk"], atol=1e-5)
     assert not np.allclose(arrays["chunk"], stored.shards[0][0]["chunk"])
+    # Worker processes, each with its own simulator, give the same labels.
+    assert relabel(src, tmp_path / "far-2", ["w_offset=-1.0"], workers=2) == far
+    parallel = SampleCache(tmp_path / "far-2").shards[0][0]
+    for key in ("raw_expert", "chunk"):
+        np.testing.assert_array_equal(parallel[key], arrays[key])
     assert json.loads((tmp_path / "low" / "dagger_config.json").read_text())[
         "teacher_overrides"
     ] == ["max_altitude=1.0"]

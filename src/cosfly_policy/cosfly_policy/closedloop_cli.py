@@ -58,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(expert; correction: the policy's prior chunk corrected with the map's "
                    "ray tests, the labeller's upper bound; scene: the default pursuit prior "
                    "reading the frame); default: the policy flies")  # fmt: skip
+    p.add_argument("--teacher-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a CorrectionConfig field of the correction teacher (tuples comma-separated) "
+                   "(cosfly_sim/correction.py; repeatable)")  # fmt: skip
     p.add_argument("--json", default=None, help="write the per-episode rows and summary here")
     p.add_argument("--quiet", action="store_true", help="no per-episode lines")
     p.add_argument("--episode-ids", default="", help="comma-separated ids instead of --episodes")
@@ -89,11 +92,18 @@ def main(argv: list[str] | None = None) -> int:
         view = parse_view(args.view)
     except ValueError as err:
         raise SystemExit(f"--view: {err}") from None
+    from cosfly_sim.correction import CorrectionConfig
+
+    try:
+        correction = CorrectionConfig().with_overrides(args.teacher_set)
+    except ValueError as err:
+        raise SystemExit(f"--teacher-set: {err}") from None
     runner = ClosedLoopRunner(
         render=not args.no_render,
         history=args.history,
         privileged=args.policy == "expert",
         view=view,
+        correction=correction,
     )
     teach = {} if args.teacher is None else {"teacher": args.teacher, "expert_prob": 1.0,
                                               "rng": np.random.default_rng(0)}  # fmt: skip

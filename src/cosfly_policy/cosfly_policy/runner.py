@@ -104,11 +104,13 @@ class ClosedLoopRunner:
         privileged: bool = False,
         view: tuple[int, int] | None = None,
         crop_size: int = CROP_SIZE,
+        correction=None,
     ):
         """privileged: windows carry the live env, for the expert policy (``make_policy
         ("expert")``) as the tracker's ``needs_privileged`` does; learned policies never.
         view, crop_size: the model view (module docstring); crop_size is the model's
-        ``ProcessingConfig.crop_size``."""
+        ``ProcessingConfig.crop_size``. correction: the correction teacher's
+        ``CorrectionConfig`` (default: its defaults)."""
         from cosfly_sim.env import TrackingEnv
 
         if history not in HISTORY_MODES:
@@ -118,7 +120,9 @@ class ClosedLoopRunner:
         self.privileged = privileged
         self.view = view if render else None
         self.crop_size = int(crop_size)
-        self.env = TrackingEnv(render=render, seed_offset=seed_offset, view=self.view)
+        self.env = TrackingEnv(
+            render=render, seed_offset=seed_offset, view=self.view, correction=correction
+        )
         self.controller = RecedingHorizonController()
 
     def close(self) -> None:

@@ -11,6 +11,13 @@ next steps, predicted at constant velocity from its last second of motion (causa
 knowledge of its future route), and it refuses offsets that come closer than a margin to
 the inflated obstacle map. The residual it labels is that offset, ramped in over the first
 two steps: small, low-dimensional, and caused by occluders the camera can see.
+
+Variants, each a ``CorrectionConfig`` field that ``--teacher-set`` / ``relabel --set``
+reach (off by default; docs/model-card.md, v15, scores each as a teacher): the prior's own
+path stays admissible where it is not clear (``keep_prior_path``: moves for the line of
+sight only), the target's true route instead of its forecast (``true_future``: not causal),
+headings turned to the target (``aim_yaw``), and the vertical field of view as part of
+seeing it (``in_view``).
 """
 
 from __future__ import annotations
@@ -21,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .expert import TARGET_Z, ExpertPlanner
-from .limits import STEP_DT, UAV_LIMITS, UavLimits
+from .limits import STEP_DT, UAV_LIMITS, UavLimits, wrap_angle
 from .overrides import apply_overrides
 from .pedestrians import HEAD_Z
 
@@ -37,10 +44,22 @@ class CorrectionConfig:
     max_altitude: float = 24.0
     ramp: tuple[float, ...] = (0.6, 0.4)  # how the offset is spread over the first steps
     motion_s: float = 1.0  # the target's velocity from its last this-many seconds
+    # Where the prior's own path is not clear of the inflated map, keep it admissible, so
+    # that the teacher moves for a better line of sight only, never for clearance alone.
+    keep_prior_path: bool = False
+    # Score the offsets against where the target will really be (its route is known to the
+    # simulator), not its constant-velocity forecast: a non-causal teacher.
+    true_future: bool = False
+    # Turn each step's heading to the target's forecast position seen from the shifted
+    # path (within the yaw rate), instead of keeping the prior's headings.
+    aim_yaw: bool = False
+    # Count a step's line of sight only where the target is also inside the camera's
+    # vertical field of view (fixed pitch): not too steep below, not too far ahead.
+    in_view: bool = False
 
     def with_overrides(self, items) -> CorrectionConfig:
-        """A copy with ``FIELD=VALUE`` strings applied to its scalar fields (the offset
-        grids stay); ValueError names a field or value that does not parse."""
+        """A copy with ``FIELD=VALUE`` strings applied (a grid or weight tuple written
+        comma-separated); ValueError names a field or value that does not parse."""
         return apply_overrides(self, items)
 
 
@@ -57,14 +76,21 @@ class ChunkCorrector:
         self.offsets = np.array(
             [(a, lat, dz) for a in config.along_m for lat in config.lateral_m
              for dz in config.vertical_m], np.float64)  # fmt: skip
+        zero = np.flatnonzero(~self.offsets.any(axis=1))
+        if config.keep_prior_path and not len(zero):
+            raise ValueError("keep_prior_path needs the zero offset in the grids")
+        self.zero = int(zero[0]) if len(zero) else -1
 
-    def target_forecast(self, t: float) -> np.ndarray:
-        """(K, 2) the target's xy over the next K steps, at its velocity of the last
-        ``motion_s`` seconds (causal)."""
+    def target_forecast(self, t: float, k: int | None = None) -> np.ndarray:
+        """(K, 2) the target's xy over the next K steps (default: the scored ones), at its
+        velocity of the last ``motion_s`` seconds (causal), or where it will be
+        (``true_future``)."""
+        steps = np.arange(1, (k or len(self.cfg.step_weights)) + 1) * STEP_DT
+        if self.cfg.true_future:
+            return np.stack([self.planner.target_xy(t + dt) for dt in steps])
         now = self.planner.target_xy(t)
         vel = (now - self.planner.target_xy(t - self.cfg.motion_s)) / self.cfg.motion_s
-        steps = np.arange(1, len(self.cfg.step_weights) + 1)[:, None] * STEP_DT
-        return now[None, :] + vel[None, :] * steps
+        return now[None, :] + vel[None, :] * steps[:, None]
 
     def scores(self, chunk: np.ndarray, pose: np.ndarray, t: float) -> np.ndarray:
         """(N,) the weighted visibility of each offset's path over the next K steps, less
@@ -82,27 +108,53 @@ class ChunkCorrector:
         goals = np.stack([np.c_[tgt, np.full(k, TARGET_Z)], np.c_[tgt, np.full(k, HEAD_Z)]], 1)
         goals = np.broadcast_to(goals[None], (len(shift), k, 2, 3)).reshape(-1, 2, 3)
         free = self.planner.rays_free(pos.reshape(-1, 3), goals).mean(1).reshape(-1, k)
+        if c.in_view:
+            free = free * self.in_vertical_view(pos, tgt)
         top = self.planner.heightmap.clearance_top(pos[..., :2].reshape(-1, 2)).reshape(-1, k)
         clear = ((pos[..., 2] > top + c.clearance_m) & (pos[..., 2] < c.max_altitude)).all(1)
+        if c.keep_prior_path:
+            clear[self.zero] = True
         score = free @ np.asarray(c.step_weights) - c.w_offset * np.linalg.norm(shift, axis=1)
         return np.where(clear, score, -np.inf)
 
+    def in_vertical_view(self, pos: np.ndarray, tgt: np.ndarray) -> np.ndarray:
+        """(N, K) whether the target at ``tgt`` (K, 2) is inside the camera's vertical field
+        of view (less the planner's margin) from positions ``pos`` (N, K, 3)."""
+        k = self.planner.k
+        horiz = np.maximum(np.linalg.norm(tgt[None] - pos[..., :2], axis=-1), 1e-3)
+        depression = np.degrees(np.arctan2(pos[..., 2] - TARGET_Z, horiz))
+        half_v = math.degrees(k.vfov / 2) - self.planner.cfg.view_margin_deg
+        return np.abs(depression - math.degrees(k.pitch)) <= half_v
+
     def correct(self, chunk: np.ndarray, pose: np.ndarray, t: float) -> np.ndarray:
-        """(H, 4) the chunk shifted by the best offset (the chunk itself if none is clear)."""
-        chunk = np.asarray(chunk, np.float64)
-        score = self.scores(chunk, np.asarray(pose, np.float64), t)
-        if not np.isfinite(score).any():
-            return chunk.copy()
-        yaw = float(pose[3])
-        a, lat, dz = self.offsets[int(np.argmax(score))]
-        shift = np.array([a * math.cos(yaw) - lat * math.sin(yaw),
-                          a * math.sin(yaw) + lat * math.cos(yaw), dz])  # fmt: skip
-        out = chunk.copy()
-        lim = self.limits
-        for j, frac in enumerate(self.cfg.ramp[: len(out)]):
-            out[j, :3] += frac * shift
-            n = float(np.hypot(out[j, 0], out[j, 1]))
-            if n > lim.max_step_xy:
-                out[j, :2] *= lim.max_step_xy / n
-            out[j, 2] = float(np.clip(out[j, 2], -lim.max_step_z, lim.max_step_z))
+        """(H, 4) the chunk shifted by the best offset (not shifted if none is clear), its
+        headings turned to the target with ``aim_yaw``."""
+        out = np.asarray(chunk, np.float64).copy()
+        pose = np.asarray(pose, np.float64)
+        score = self.scores(out, pose, t)
+        if np.isfinite(score).any():
+            yaw = float(pose[3])
+            a, lat, dz = self.offsets[int(np.argmax(score))]
+            shift = np.array([a * math.cos(yaw) - lat * math.sin(yaw),
+                              a * math.sin(yaw) + lat * math.cos(yaw), dz])  # fmt: skip
+            lim = self.limits
+            for j, frac in enumerate(self.cfg.ramp[: len(out)]):
+                out[j, :3] += frac * shift
+                n = float(np.hypot(out[j, 0], out[j, 1]))
+                if n > lim.max_step_xy:
+                    out[j, :2] *= lim.max_step_xy / n
+                out[j, 2] = float(np.clip(out[j, 2], -lim.max_step_z, lim.max_step_z))
+        if self.cfg.aim_yaw:
+            self.aim(out, pose, t)
         return out
+
+    def aim(self, chunk: np.ndarray, pose: np.ndarray, t: float) -> None:
+        """Set ``chunk``'s yaw deltas, in place, to face the target's forecast position
+        from each step's end, as far as the yaw rate allows."""
+        path = np.asarray(pose[:3], np.float64) + np.cumsum(chunk[:, :3], axis=0)
+        rel = self.target_forecast(t, len(chunk)) - path[:, :2]
+        yaw, most = float(pose[3]), self.limits.max_step_yaw
+        for j in range(len(chunk)):
+            dyaw = float(np.clip(wrap_angle(math.atan2(rel[j, 1], rel[j, 0]) - yaw), -most, most))
+            chunk[j, 3] = dyaw
+            yaw = float(wrap_angle(yaw + dyaw))

@@ -17,7 +17,7 @@ import numpy as np
 import pybullet as pb
 
 from .camera import DEFAULT_CAMERA, Camera, CameraIntrinsics
-from .correction import ChunkCorrector
+from .correction import ChunkCorrector, CorrectionConfig
 from .episode import EpisodeSpec, spec_problems
 from .expert import ExpertPlanner
 from .limits import FRAME_DT, FRAMES_PER_STEP
@@ -89,6 +89,8 @@ class TrackingEnv:
     instead of the camera's own; ``render_region`` then renders any full-resolution part of
     the newest frame on demand. That is what a model consumes (downscaled frames and a crop),
     for a fraction of the cost (docs/benchmarks.md, "model view").
+
+    correction: the settings of the correction teacher (``corrected_chunk``).
     """
 
     def __init__(
@@ -97,6 +99,7 @@ class TrackingEnv:
         seed_offset: int = 0,
         camera: CameraIntrinsics = DEFAULT_CAMERA,
         view: tuple[int, int] | None = None,
+        correction: CorrectionConfig | None = None,
     ):
         if view is not None and (camera.width % view[0] or camera.height % view[1]
                                  or camera.width // view[0] != camera.height // view[1]):  # fmt: skip
@@ -121,6 +124,7 @@ class TrackingEnv:
         self.target: Pedestrian | None = None
         self.distractors: list[Pedestrian] = []
         self.expert: ExpertPlanner | None = None
+        self.correction = correction or CorrectionConfig()
         self.corrector: ChunkCorrector | None = None
         self._names: dict[int, BodyInfo] = {}
         self._path_cache: dict[str, np.ndarray] = {}
@@ -184,7 +188,7 @@ class TrackingEnv:
             self.intrinsics,
             planned_frames=spec.planned_frames,
         )
-        self.corrector = ChunkCorrector(self.expert)
+        self.corrector = ChunkCorrector(self.expert, self.correction)
         self.frame_index = 0
         self.step_index = 0
         self.done = False

@@ -12,7 +12,8 @@ C = TypeVar("C")
 
 def apply_overrides(config: C, items: Iterable[str]) -> C:
     """A copy of ``config`` with the items applied; ValueError names a field that does not
-    exist, a value that does not parse, or a field that is not a number or a flag."""
+    exist, a value that does not parse, or a field that is not a number, a flag or a tuple
+    of numbers (written comma-separated: ``step_weights=1,0.8,0.6``)."""
     name = type(config).__name__
     fields = {f.name for f in dataclasses.fields(config)}
     changes = {}
@@ -25,6 +26,11 @@ def apply_overrides(config: C, items: Iterable[str]) -> C:
             if value.lower() not in ("1", "true", "yes", "0", "false", "no"):
                 raise ValueError(f"{item!r}: {key} takes true or false")
             changes[key] = value.lower() in ("1", "true", "yes")
+        elif kind is tuple:
+            try:
+                changes[key] = tuple(float(v) for v in value.split(","))
+            except ValueError:
+                raise ValueError(f"{item!r}: {key} takes comma-separated numbers") from None
         elif kind in (int, float, str):
             try:
                 changes[key] = kind(value)

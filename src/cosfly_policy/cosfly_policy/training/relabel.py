@@ -102,11 +102,47 @@ def relabel_shard(
     return counts
 
 
-def relabel(src: Path, dst: Path, overrides: list[str], limit: int = 0) -> dict:
-    """Every shard of run ``src`` relabelled into ``dst`` (resumable: finished shards are
-    skipped); the totals, also written to ``dst/relabel.json``."""
-    from cosfly_sim.correction import CorrectionConfig
+_worker_env = None  # one pixel-free TrackingEnv per worker process
+
+
+def _relabel_in_worker(task) -> dict:
+    global _worker_env
     from cosfly_sim.env import TrackingEnv
+
+    if _worker_env is None:
+        _worker_env = TrackingEnv(render=False)
+    return relabel_shard(_worker_env, *task)
+
+
+def relabel_shards(todo, source, variant, config, workers: int):
+    """(shard, counts) for each (shard, out, spec) of ``todo`` as it finishes; ``workers``
+    processes, each with its own simulator (1: in this process)."""
+    if workers <= 1:
+        from cosfly_sim.env import TrackingEnv
+
+        env = TrackingEnv(render=False)
+        try:
+            for shard, out, spec in todo:
+                yield shard, relabel_shard(env, shard, out, spec, source, variant, config)
+        finally:
+            env.close()
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {
+            pool.submit(_relabel_in_worker, (shard, out, spec, source, variant, config)): shard
+            for shard, out, spec in todo
+        }
+        for future in as_completed(futures):
+            yield futures[future], future.result()
+
+
+def relabel(src: Path, dst: Path, overrides: list[str], limit: int = 0, workers: int = 1) -> dict:
+    """Every shard of run ``src`` relabelled into ``dst`` (resumable: finished shards are
+    skipped) by ``workers`` processes; the totals, also written to ``dst/relabel.json``."""
+    from cosfly_sim.correction import CorrectionConfig
 
     if not (src / "dagger_config.json").exists():
         raise ValueError(f"{src}: not a cosfly-train dagger run (no dagger_config.json)")
@@ -135,31 +171,27 @@ def relabel(src: Path, dst: Path, overrides: list[str], limit: int = 0) -> dict:
     if previous and previous.get("overrides") != overrides:
         raise ValueError(f"{dst}: relabelled with {previous.get('overrides')}, not {overrides}")
     totals = previous.get("totals", {"shards": 0, "decisions": 0, "changed": 0, "kept": 0})
-    env = TrackingEnv(render=False)
-    t0 = time.monotonic()
-    try:
-        for i, shard in enumerate(shards, 1):
-            out = dst / shard.parent.name / shard.name
-            if out.exists():
-                continue
-            match = SHARD_NAME.match(shard.name)
-            if match is None or match["episode"] not in episodes:
-                raise ValueError(
-                    f"{shard}: no episode of the run's suites {run_cfg.get('suite')!r}"
-                )
+    todo = []
+    for shard in shards:
+        match = SHARD_NAME.match(shard.name)
+        if match is None or match["episode"] not in episodes:
+            raise ValueError(f"{shard}: no episode of the run's suites {run_cfg.get('suite')!r}")
+        out = dst / shard.parent.name / shard.name
+        if not out.exists():
             out.parent.mkdir(exist_ok=True)
-            spec = episodes[match["episode"]]
-            counts = relabel_shard(env, shard, out, spec, source, variant, config)
-            totals = {"shards": totals["shards"] + 1} | {
-                k: totals[k] + counts[k] for k in ("decisions", "changed", "kept")
-            }
-            record.write_text(json.dumps({"source": str(src), "overrides": overrides,
-                                          "totals": totals}, indent=1))  # fmt: skip
-            log.info("[%d/%d] %s: %d of %d labels changed, %d kept (%.0f s)", i, len(shards),
-                     shard.name, counts["changed"], counts["decisions"], counts["kept"],
-                     time.monotonic() - t0)  # fmt: skip
-    finally:
-        env.close()
+            todo.append((shard, out, episodes[match["episode"]]))
+    t0 = time.monotonic()
+    done = len(shards) - len(todo)
+    for shard, counts in relabel_shards(todo, source, variant, config, workers):
+        done += 1
+        totals = {"shards": totals["shards"] + 1} | {
+            k: totals[k] + counts[k] for k in ("decisions", "changed", "kept")
+        }
+        record.write_text(json.dumps({"source": str(src), "overrides": overrides,
+                                      "totals": totals}, indent=1))  # fmt: skip
+        log.info("[%d/%d] %s: %d of %d labels changed, %d kept (%.0f s)", done, len(shards),
+                 shard.name, counts["changed"], counts["decisions"], counts["kept"],
+                 time.monotonic() - t0)  # fmt: skip
     (dst / "dagger_config.json").write_text(
         json.dumps(
             run_cfg | {"teacher": "correction", "teacher_overrides": own_overrides + overrides},
@@ -182,11 +214,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("dst", type=Path, help="the relabelled run folder (resumes where it stopped)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="a CorrectionConfig scalar field (cosfly_sim/correction.py); repeatable")  # fmt: skip
+                   help="a CorrectionConfig field (cosfly_sim/correction.py; tuples comma-separated); repeatable")  # fmt: skip
     p.add_argument("--limit", type=int, default=0, help="only the first N shards (0: all)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes, each with its own simulator (default 1)")  # fmt: skip
     args = p.parse_args(argv)
+    if args.workers < 1:
+        p.error("--workers must be at least 1")
     try:
-        totals = relabel(args.src, args.dst, args.set, args.limit)
+        totals = relabel(args.src, args.dst, args.set, args.limit, args.workers)
     except ValueError as err:
         p.error(str(err))
     print(json.dumps(totals))
