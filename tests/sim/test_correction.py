@@ -159,20 +159,27 @@ def test_the_teacher_variants_aim_at_the_target_see_its_true_route_and_its_view(
         yaw = pose[3] + np.cumsum(out[:, 3])
         most = UAV_LIMITS.max_step_yaw
         assert np.all(np.abs(out[:, 3]) <= most + 1e-9)
+        free_steps = 0
         for j in range(len(out)):
             bearing = np.arctan2(*(targets[j] - ends[j, :2])[::-1])
             if abs(out[j, 3]) < most - 1e-9:  # not rate-limited: it faces the target
                 assert abs(wrap_angle(bearing - yaw[j])) < 1e-6
-        # in_view: straight above the target it is out of the tilted camera's view.
-        viewer = ChunkCorrector(planner, CorrectionConfig(in_view=True))
-        tgt = planner.target_xy(t)[None]
-        k = planner.k
+                free_steps += 1
+        assert free_steps > 0
+        # in_view: straight above the target it is out of the tilted camera's view, and a
+        # path there scores no line of sight where the plain teacher counts the free rays.
+        tgt = planner.target_xy(t)
         standoff = 20.0
-        good = np.array(
-            [[[tgt[0, 0] - standoff, tgt[0, 1], TARGET_Z + standoff * np.tan(k.pitch)]]]
-        )
-        above = np.array([[[tgt[0, 0] + 0.5, tgt[0, 1], 20.0]]])
-        assert viewer.in_vertical_view(good, tgt).all()
-        assert not viewer.in_vertical_view(above, tgt).any()
+        good = np.array([tgt[0] - standoff, tgt[1], TARGET_Z + standoff * np.tan(planner.k.pitch)])
+        above = np.array([tgt[0] + 0.5, tgt[1], 20.0])
+        assert planner.off_vertical_view(good, tgt) == 0
+        assert planner.off_vertical_view(above, tgt) > 10
+        hover = np.zeros_like(prior)  # stay where we are
+        over = np.r_[above, pose[3]]
+        viewer = ChunkCorrector(planner, CorrectionConfig(in_view=True, keep_prior_path=True))
+        plain = ChunkCorrector(planner, CorrectionConfig(keep_prior_path=True))
+        env.restore_scene(t, over)
+        zero = plain.zero
+        assert viewer.scores(hover, over, t)[zero] < plain.scores(hover, over, t)[zero]
     finally:
         runner.close()

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from cosfly_sim.expert_policy import PRIVILEGED_ENV
@@ -35,6 +36,9 @@ from cosfly_policy.interface import Policy, Prediction, Window
 from cosfly_policy.models.cosfly_vla.configuration import ProcessingConfig
 from cosfly_policy.models.cosfly_vla.processing import crop_origin, last_known_box
 from cosfly_policy.tracker_core import predicted_history
+
+if TYPE_CHECKING:
+    from cosfly_sim.correction import CorrectionConfig
 
 HISTORY_MODES = ("truth", "predicted")
 # Who labels (and, with expert_prob, flies) a visited step: the full privileged expert,
@@ -104,7 +108,7 @@ class ClosedLoopRunner:
         privileged: bool = False,
         view: tuple[int, int] | None = None,
         crop_size: int = CROP_SIZE,
-        correction=None,
+        correction: CorrectionConfig | None = None,
     ):
         """privileged: windows carry the live env, for the expert policy (``make_policy
         ("expert")``) as the tracker's ``needs_privileged`` does; learned policies never.

@@ -109,22 +109,13 @@ class ChunkCorrector:
         goals = np.broadcast_to(goals[None], (len(shift), k, 2, 3)).reshape(-1, 2, 3)
         free = self.planner.rays_free(pos.reshape(-1, 3), goals).mean(1).reshape(-1, k)
         if c.in_view:
-            free = free * self.in_vertical_view(pos, tgt)
+            free = free * (self.planner.off_vertical_view(pos, tgt[None]) == 0)
         top = self.planner.heightmap.clearance_top(pos[..., :2].reshape(-1, 2)).reshape(-1, k)
         clear = ((pos[..., 2] > top + c.clearance_m) & (pos[..., 2] < c.max_altitude)).all(1)
         if c.keep_prior_path:
             clear[self.zero] = True
         score = free @ np.asarray(c.step_weights) - c.w_offset * np.linalg.norm(shift, axis=1)
         return np.where(clear, score, -np.inf)
-
-    def in_vertical_view(self, pos: np.ndarray, tgt: np.ndarray) -> np.ndarray:
-        """(N, K) whether the target at ``tgt`` (K, 2) is inside the camera's vertical field
-        of view (less the planner's margin) from positions ``pos`` (N, K, 3)."""
-        k = self.planner.k
-        horiz = np.maximum(np.linalg.norm(tgt[None] - pos[..., :2], axis=-1), 1e-3)
-        depression = np.degrees(np.arctan2(pos[..., 2] - TARGET_Z, horiz))
-        half_v = math.degrees(k.vfov / 2) - self.planner.cfg.view_margin_deg
-        return np.abs(depression - math.degrees(k.pitch)) <= half_v
 
     def correct(self, chunk: np.ndarray, pose: np.ndarray, t: float) -> np.ndarray:
         """(H, 4) the chunk shifted by the best offset (not shifted if none is clear), its

@@ -206,15 +206,21 @@ class ExpertPlanner:
         cost = c.w_los * (1 - free[:, :3].mean(axis=1)) + c.w_mid * (1 - free[:, 3])
         return cost + self._shape_cost(nodes, tgt)
 
+    def off_vertical_view(self, pos: np.ndarray, tgt_xy: np.ndarray) -> np.ndarray:
+        """(...) degrees by which the target (its centre at ``tgt_xy`` (..., 2)) seen from
+        ``pos`` (..., 3) lies outside the fixed-pitch camera's vertical field of view, less
+        the view margin; 0 inside."""
+        horiz = np.maximum(np.linalg.norm(tgt_xy - pos[..., :2], axis=-1), 1e-3)
+        depression = np.degrees(np.arctan2(pos[..., 2] - TARGET_Z, horiz))
+        half_v = math.degrees(self.k.vfov / 2) - self.cfg.view_margin_deg
+        return np.maximum(0.0, np.abs(depression - math.degrees(self.k.pitch)) - half_v)
+
     def _shape_cost(self, pos: np.ndarray, tgt: np.ndarray) -> np.ndarray:
         """Stand-off, field-of-view and altitude terms for positions (N, 3)."""
         c = self.cfg
         rel = np.array([tgt[0], tgt[1], TARGET_Z])[None, :] - pos
         dist = np.linalg.norm(rel, axis=1)
-        horiz = np.linalg.norm(rel[:, :2], axis=1)
-        depression = np.degrees(np.arctan2(pos[:, 2] - TARGET_Z, np.maximum(horiz, 1e-3)))
-        half_v = math.degrees(self.k.vfov / 2) - c.view_margin_deg
-        off_v = np.maximum(0.0, np.abs(depression - math.degrees(self.k.pitch)) - half_v)
+        off_v = self.off_vertical_view(pos, tgt)
         return (
             c.w_dist * np.abs(dist - c.standoff)
             + c.w_view * off_v
@@ -335,10 +341,7 @@ class ExpertPlanner:
         c = self.cfg
         tgt = self.target_xy(t_end)
         rel = np.array([tgt[0], tgt[1], TARGET_Z])[None, :] - ends
-        horiz = np.maximum(np.linalg.norm(rel[:, :2], axis=1), 1e-3)
-        depression = np.degrees(np.arctan2(ends[:, 2] - TARGET_Z, horiz))
-        half_v = math.degrees(self.k.vfov / 2) - c.view_margin_deg
-        off_v = np.maximum(0.0, np.abs(depression - math.degrees(self.k.pitch)) - half_v)
+        off_v = self.off_vertical_view(ends, tgt)
         bearing_err = np.abs(
             (np.arctan2(rel[:, 1], rel[:, 0]) - yaw + math.pi) % (2 * math.pi) - math.pi
         )

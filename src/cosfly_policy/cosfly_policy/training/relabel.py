@@ -42,9 +42,9 @@ RELABELLED = ("raw_expert.npy", "chunk.npy")
 def decision_stamp(row: int) -> float:
     """The time of the newest frame when the row-th decision of an episode was made
     (reset produces one step's frames, each decision follows one more step's)."""
-    from cosfly_sim.limits import FRAME_DT, FRAMES_PER_STEP
+    from cosfly_sim.bridge_core import decision_frame, frame_stamp
 
-    return (FRAMES_PER_STEP * (row + 1) - 1) * FRAME_DT
+    return frame_stamp(decision_frame(row))
 
 
 def run_config(run: Path) -> tuple[Path, CosFlyVLAConfig]:
