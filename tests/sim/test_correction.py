@@ -183,3 +183,48 @@ def test_the_teacher_variants_aim_at_the_target_see_its_true_route_and_its_view(
         assert viewer.scores(hover, over, t)[zero] < plain.scores(hover, over, t)[zero]
     finally:
         runner.close()
+
+
+def test_the_switch_teacher_takes_the_experts_chunk_only_where_it_sees_more_steps(
+    suburb_episode,
+):
+    from cosfly_policy.policies.pursuit import PursuitPolicy
+    from cosfly_policy.runner import ClosedLoopRunner
+    from cosfly_policy.training.relabel import decision_stamp, window_velocity
+
+    runner = ClosedLoopRunner(render=False)
+    try:
+        run = runner.fly(PursuitPolicy(), suburb_episode, keep=True)
+        env = runner.env
+        planner = env.expert
+        plain = ChunkCorrector(planner)
+        switch = ChunkCorrector(planner, CorrectionConfig(expert_switch_steps=1))
+        assert not np.isfinite(CorrectionConfig().expert_switch_steps)  # off by default
+        switched = kept = 0
+        for j, d in enumerate(run.decisions[::3]):
+            row = 3 * j
+            pose, t = d.window.poses[-1].astype(np.float64), decision_stamp(row)
+            velocity = window_velocity(d.window.poses)
+            env.restore_scene(t, pose)
+            prior = d.prediction.chunk.astype(np.float64)
+            shifted = plain.correct(prior, pose, t)
+            expert = planner.plan(pose, t, len(prior), velocity)
+            out = switch.correct(prior, pose, t, velocity)
+            gain = switch.seen_steps(expert, pose, t) - switch.seen_steps(shifted, pose, t)
+            if gain >= 1:
+                np.testing.assert_array_equal(out, expert)
+                switched += 1
+            else:
+                np.testing.assert_array_equal(out, shifted)
+                kept += 1
+            assert 0 <= switch.seen_steps(out, pose, t) <= len(out)
+        assert switched > 0 and kept > 0
+        # Turned away from the target, no step end sees it.
+        pose, t = run.decisions[5].window.poses[-1].astype(np.float64), decision_stamp(5)
+        env.restore_scene(t, pose)
+        rel = planner.target_xy(t) - pose[:2]
+        away = pose.copy()
+        away[3] = np.arctan2(rel[1], rel[0]) + np.pi
+        assert switch.seen_steps(np.zeros((8, 4)), away, t) == 0
+    finally:
+        runner.close()

@@ -27,16 +27,26 @@ def finish(step) -> None:
 def test_steps_parse_with_the_real_clis_and_chain_into_each_other(tmp_path):
     from cosfly_policy.training.cli import make_parser
     from cosfly_policy.training.dagger import build_parser
+    from cosfly_policy.training.relabel import build_parser as relabel_parser
+    from cosfly_sim.correction import CorrectionConfig
 
-    steps = ship_steps(tmp_path / "ship", tmp_path / "data", workers=2)
-    assert [s.name for s in steps] == ["sft", "v6", "rounds", "fit"]
+    switch = ("expert_switch_steps=2",)
+    steps = ship_steps(tmp_path / "ship", tmp_path / "data", workers=2, fit_teacher=switch)
+    assert [s.name for s in steps] == ["sft", "v6", "rounds", "relabel", "fit"]
     sft = make_parser().parse_args(list(steps[0].argv))
     assert sft.command == "all" and Path(sft.export) == steps[0].output
-    parsed = [vars(build_parser().parse_args(list(s.argv[1:]))) for s in steps[1:]]
-    for previous, step, args in zip(steps[:-1], steps[1:], parsed, strict=True):
+    trained = [s for s in steps if s.name != "relabel"]
+    parsed = [vars(build_parser().parse_args(list(s.argv[1:]))) for s in trained[1:]]
+    for previous, step, args in zip(trained[:-1], trained[1:], parsed, strict=True):
         assert step.argv[0] == "dagger"
         assert Path(args["init_from"]) == previous.output  # each starts where the last ended
     v6, rounds, fit = parsed
+    # With a fit teacher the fit learns the rounds' decisions relabelled by it.
+    relabel = relabel_parser().parse_args(list(steps[3].argv[1:]))
+    assert steps[3].argv[0] == "relabel" and Path(relabel.src) == Path(rounds["out"])
+    assert Path(fit["cache_from"]) == Path(relabel.dst) == steps[3].output
+    assert CorrectionConfig().with_overrides(relabel.set).expert_switch_steps == 2
+    assert relabel.workers == 2
     assert v6["teacher"] == "expert" and v6["serve_residual_scale"] == 0.0
     # checkpoints/v6 holds round 1's weights (its metadata: stage dagger-1): two rounds
     from cosfly_policy.models.cosfly_vla.checkpoint import read_checkpoint_doc
@@ -54,7 +64,7 @@ def test_steps_parse_with_the_real_clis_and_chain_into_each_other(tmp_path):
     assert rounds["prior_overrides"] == ""  # the rounds fly the shipped prior
     assert rounds["teacher"] == "correction" and rounds["view"] == "160x90"
     assert rounds["rounds"] * rounds["episodes_per_round"] == 240
-    assert Path(fit["cache_from"]) == Path(rounds["out"]) and fit["steps_per_round"] == 3000
+    assert fit["steps_per_round"] == 3000
     assert fit["serve_residual_scale"] == 0.5 and Path(fit["export"]) == steps[-1].output
     served = read_checkpoint_doc(DEFAULT)[1]["metadata"]  # the chain exports what ships
     assert fit["serve_flow_steps"] == served["flow_steps"] == 1
@@ -67,7 +77,8 @@ def test_the_shortening_knobs_reach_only_the_steps_they_name(tmp_path):
 
     def parsed(**knobs):
         steps = ship_steps(tmp_path / "ship", tmp_path / "data", **knobs)
-        return [vars(build_parser().parse_args(list(s.argv[1:]))) for s in steps[1:]]
+        return [vars(build_parser().parse_args(list(s.argv[1:]))) for s in steps[1:]
+                if s.argv[0] == "dagger"]  # fmt: skip
 
     v6, rounds, fit = parsed()
     assert v6["view"] == "" and rounds["steps_per_round"] == 800  # the v12 chain by default
@@ -77,10 +88,18 @@ def test_the_shortening_knobs_reach_only_the_steps_they_name(tmp_path):
     assert {k: v for k, v in short[0].items() if k != "view"} == {
         k: v for k, v in v6.items() if k != "view"
     }
+    # By default the fit learns the rounds' own labels (the v12-v14 chain).
+    own = ship_steps(tmp_path / "ship", tmp_path / "data")
+    assert [s.name for s in own] == ["sft", "v6", "rounds", "fit"]
+    own_fit = vars(build_parser().parse_args(list(own[-1].argv[1:])))
+    assert Path(own_fit["cache_from"]) == Path(rounds["out"])
+    assert {k: v for k, v in own_fit.items() if k != "cache_from"} == {
+        k: v for k, v in fit.items() if k != "cache_from"
+    }
 
 
 def test_a_rerun_skips_finished_steps_and_resumes_the_first_unfinished(tmp_path):
-    steps = ship_steps(tmp_path / "ship", tmp_path / "data")
+    steps = ship_steps(tmp_path / "ship", tmp_path / "data", fit_teacher=("w_offset=0.01",))
     finish(steps[0])
     finish(steps[1])
     ran = []
@@ -97,8 +116,8 @@ def test_a_rerun_skips_finished_steps_and_resumes_the_first_unfinished(tmp_path)
     assert code == 3 and ran == [list(steps[2].argv)]
     assert not steps[3].done()
     code, timings = run_chain(steps, fails_then_works, record)
-    assert code == 0 and ran[1:] == [list(steps[2].argv), list(steps[3].argv)]
-    assert set(timings) == {"rounds", "fit"}  # the finished steps did not run again
+    assert code == 0 and ran[1:] == [list(s.argv) for s in steps[2:]]
+    assert set(timings) == {"rounds", "relabel", "fit"}  # the finished steps did not run again
     assert json.loads(record.read_text()) == timings
 
 
@@ -114,9 +133,13 @@ def test_the_command_exports_the_finished_chain_and_dry_run_lists_what_is_left(t
     for step in steps[:2]:
         finish(step)
     cli = [sys.executable, "-m", "cosfly_policy.training.cli", "ship", "--out", str(out)]
+    relabelled = [line for line in subprocess.run(
+        [*cli, "--fit-set", "w_offset=0.01", "--dry-run"], capture_output=True, text=True,
+        check=True).stdout.splitlines() if line.startswith("cosfly-train")]  # fmt: skip
+    assert relabelled[1].startswith("cosfly-train relabel") and "w_offset=0.01" in relabelled[1]
     listing = subprocess.run([*cli, "--dry-run"], capture_output=True, text=True, check=True)
     commands = [line for line in listing.stdout.splitlines() if line.startswith("cosfly-train")]
-    assert commands == [steps[2].command(), steps[3].command()]
+    assert commands == [s.command() for s in steps[2:]]
     for step in steps[2:]:
         finish(step)
     dest = tmp_path / "exported"
@@ -124,7 +147,8 @@ def test_the_command_exports_the_finished_chain_and_dry_run_lists_what_is_left(t
     assert done.returncode == 0, done.stderr
     for name in (WEIGHTS_FILE, CONFIG_FILE):
         assert (dest / name).read_bytes() == (DEFAULT / name).read_bytes()
-    for flag, value in (("--workers", "0"), ("--round-steps", "0"), ("--v6-view", "100x50")):
+    for flag, value in (("--workers", "0"), ("--round-steps", "0"), ("--v6-view", "100x50"),
+                        ("--fit-set", "horizon=8")):  # fmt: skip
         bad = subprocess.run([*cli, flag, value], capture_output=True, text=True)
         assert bad.returncode == 2 and flag in bad.stderr, bad.stderr
 
@@ -136,4 +160,4 @@ def test_help_names_the_steps():
         text=True,
         check=True,
     ).stdout
-    assert all(name in shown for name in ("sft", "v6", "rounds", "fit", "--export"))
+    assert all(name in shown for name in ("sft", "v6", "rounds", "relabel", "fit", "--export"))

@@ -16,8 +16,9 @@ Variants, each a ``CorrectionConfig`` field that ``--teacher-set`` / ``relabel -
 reach (off by default; docs/model-card.md, v15, scores each as a teacher): the prior's own
 path stays admissible where it is not clear (``keep_prior_path``: moves for the line of
 sight only), the target's true route instead of its forecast (``true_future``: not causal),
-headings turned to the target (``aim_yaw``), and the vertical field of view as part of
-seeing it (``in_view``).
+headings turned to the target (``aim_yaw``), the vertical field of view as part of
+seeing it (``in_view``), and the switch teacher (``expert_switch_steps``: the privileged
+expert's own chunk where it sees the target at more step ends; not causal, v16).
 """
 
 from __future__ import annotations
@@ -56,6 +57,10 @@ class CorrectionConfig:
     # Count a step's line of sight only where the target is also inside the camera's
     # vertical field of view (fixed pitch): not too steep below, not too far ahead.
     in_view: bool = False
+    # The switch teacher: where the privileged expert's own chunk keeps the target (its
+    # true route) in sight at more of the chunk's step ends than the corrected prior's,
+    # by at least this many, label the expert's chunk instead (inf: never).
+    expert_switch_steps: float = math.inf
 
     def with_overrides(self, items) -> CorrectionConfig:
         """A copy with ``FIELD=VALUE`` strings applied (a grid or weight tuple written
@@ -117,9 +122,40 @@ class ChunkCorrector:
         score = free @ np.asarray(c.step_weights) - c.w_offset * np.linalg.norm(shift, axis=1)
         return np.where(clear, score, -np.inf)
 
-    def correct(self, chunk: np.ndarray, pose: np.ndarray, t: float) -> np.ndarray:
+    def correct(
+        self, chunk: np.ndarray, pose: np.ndarray, t: float, velocity: np.ndarray | None = None
+    ) -> np.ndarray:
         """(H, 4) the chunk shifted by the best offset (not shifted if none is clear), its
-        headings turned to the target with ``aim_yaw``."""
+        headings turned to the target with ``aim_yaw``; or the expert's chunk from ``pose``
+        and ``velocity`` (3,) where ``expert_switch_steps`` says it sees more."""
+        out = self._shifted(chunk, pose, t)
+        if math.isfinite(self.cfg.expert_switch_steps):
+            pose = np.asarray(pose, np.float64)
+            expert = self.planner.plan(pose, t, len(out), velocity)
+            gain = self.seen_steps(expert, pose, t) - self.seen_steps(out, pose, t)
+            if gain >= self.cfg.expert_switch_steps:
+                return expert
+        return out
+
+    def seen_steps(self, chunk: np.ndarray, pose: np.ndarray, t: float) -> int:
+        """How many of ``chunk``'s step ends see the target where it will really be: rays to
+        its centre and head free, inside the vertical view and the horizontal field of view
+        (the chunk's own headings)."""
+        pose = np.asarray(pose, np.float64)
+        path = pose[:3] + np.cumsum(chunk[:, :3], axis=0)  # (H, 3)
+        yaws = pose[3] + np.cumsum(chunk[:, 3])
+        steps = np.arange(1, len(chunk) + 1) * STEP_DT
+        tgt = np.stack([self.planner.target_xy(t + dt) for dt in steps])  # (H, 2)
+        goals = np.stack([np.c_[tgt, np.full(len(tgt), TARGET_Z)],
+                          np.c_[tgt, np.full(len(tgt), HEAD_Z)]], 1)  # fmt: skip
+        free = self.planner.rays_free(path, goals).mean(1) >= 0.5
+        rel = tgt - path[:, :2]
+        bearing = np.abs(wrap_angle(np.arctan2(rel[:, 1], rel[:, 0]) - yaws))
+        half_h = self.planner.k.hfov / 2 - math.radians(self.planner.cfg.view_margin_deg)
+        inside = (self.planner.off_vertical_view(path, tgt) == 0) & (bearing < half_h)
+        return int((free & inside).sum())
+
+    def _shifted(self, chunk: np.ndarray, pose: np.ndarray, t: float) -> np.ndarray:
         out = np.asarray(chunk, np.float64).copy()
         pose = np.asarray(pose, np.float64)
         score = self.scores(out, pose, t)

@@ -310,7 +310,7 @@ class TrackingEnv:
         if self.corrector is None:
             raise RuntimeError("reset() before corrected_chunk()")
         t_now = max(self.frame_index - 1, 0) * FRAME_DT
-        return self.corrector.correct(chunk, self.uav_pose, t_now)
+        return self.corrector.correct(chunk, self.uav_pose, t_now, self.follower.state.velocity)
 
     def restore_scene(self, stamp: float, pose: np.ndarray) -> None:
         """Put the target, the distractors and the UAV's body where they were when the

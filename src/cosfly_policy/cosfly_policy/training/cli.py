@@ -167,7 +167,7 @@ def make_parser() -> argparse.ArgumentParser:
         + ", ".join(BASELINE_STAGES)
         + " (from the cpt checkpoint). Show a stage's config "
         "with `cosfly-train STAGE --print-config`. Also: `cosfly-train ship` (the whole chain "
-        "behind the shipped default, resumable), `dagger`, `rl` (each with --help).",
+        "behind the shipped default, resumable), `dagger`, `relabel`, `rl` (each with --help).",
     )
     parser.add_argument(
         "command", choices=["data", *STAGES, "all", *BASELINE_STAGES], help="what to run"
@@ -200,6 +200,10 @@ def main(argv: list[str] | None = None) -> int:
         from cosfly_policy.training.dagger import main as dagger_main
 
         return dagger_main(argv[1:])
+    if argv[:1] == ["relabel"]:  # a DAgger cache labelled again (training/relabel.py)
+        from cosfly_policy.training.relabel import main as relabel_main
+
+        return relabel_main(argv[1:])
     if argv[:1] == ["ship"]:  # the chain behind the shipped default (training/ship.py)
         from cosfly_policy.training.ship import main as ship_main
 

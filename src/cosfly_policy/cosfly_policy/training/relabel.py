@@ -1,5 +1,5 @@
-"""``python -m cosfly_policy.training.relabel``: a DAgger run's cached decisions labelled
-again by the correction teacher with other settings, without flying them.
+"""``cosfly-train relabel``: a DAgger run's cached decisions labelled again by the
+correction teacher with other settings, without flying them.
 
 The correction teacher (cosfly_sim/correction.py) answers from the UAV's pose, the prior's
 chunk, the episode's map and where the walkers are at the decision's time, and all of it is
@@ -47,6 +47,13 @@ def decision_stamp(row: int) -> float:
     return frame_stamp(decision_frame(row))
 
 
+def window_velocity(poses: np.ndarray) -> np.ndarray:
+    """(3,) the UAV's velocity at a decision, from its window's last two poses (K, 4)."""
+    from cosfly_sim.limits import FRAME_DT
+
+    return (poses[-1, :3].astype(np.float64) - poses[-2, :3]) / FRAME_DT
+
+
 def run_config(run: Path) -> tuple[Path, CosFlyVLAConfig]:
     """The checkpoint whose processing config the run's stored chunks were made with."""
     for name in ("round-init", "round-0/checkpoint"):
@@ -83,7 +90,8 @@ def relabel_shard(
         if not np.allclose(own.correct(prior, pose, stamp), labels[j], atol=1e-4):
             counts["kept"] += 1  # not this row's time: the stored label stays
             continue
-        label = new.correct(prior, pose, stamp).astype(labels.dtype)
+        label = new.correct(prior, pose, stamp, window_velocity(arrays["raw_poses"][j]))
+        label = label.astype(labels.dtype)
         if not np.allclose(label, labels[j], atol=1e-4):  # the same answer, float32-stored
             counts["changed"] += 1
             labels[j] = label
@@ -201,10 +209,9 @@ def relabel(src: Path, dst: Path, overrides: list[str], limit: int = 0, workers:
     return totals
 
 
-def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m cosfly_policy.training.relabel",
+        prog="cosfly-train relabel",
         description=__doc__.split("\n\n")[0],
         epilog="e.g. --set clearance_m=0.5 --set w_offset=0.01; then cosfly-train dagger "
         "--cache-from DST ... to train on the new labels.",
@@ -218,6 +225,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--limit", type=int, default=0, help="only the first N shards (0: all)")
     p.add_argument("--workers", type=int, default=1,
                    help="processes, each with its own simulator (default 1)")  # fmt: skip
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    p = build_parser()
     args = p.parse_args(argv)
     if args.workers < 1:
         p.error("--workers must be at least 1")

@@ -12,6 +12,11 @@ what is finished and resumes the step that was running:
 4. ``fit``: 3,000 more steps on the whole cache, exported served at half its residual and
    one Euler step of the flow expert (its mean answer; model card v12).
 
+With ``--fit-set FIELD=VALUE`` (a ``CorrectionConfig`` override) a ``relabel`` step runs
+before the fit (``cosfly-train relabel``: the rounds' decisions labelled again offline by
+that teacher) and the fit learns those labels instead (model card v16 tried the switch
+teacher, ``expert_switch_steps=2``; it does not ship).
+
 ``--export`` copies the result (the ``fit`` step's export) to a checkpoint folder, e.g. the
 package's ``checkpoints/default``. Per-step wall times go to ``ship.json`` in the run folder.
 """
@@ -42,11 +47,13 @@ class Step:
     name: str
     what: str
     argv: tuple[str, ...]  # cosfly-train's arguments
-    output: Path  # the checkpoint folder the step leaves when it is finished
+    output: Path  # the checkpoint folder (or run folder) the step leaves when finished
     marker: Path | None = None  # a file written after the output, where the step has one
+    checkpoint: bool = True  # the output is a checkpoint folder (else the marker says done)
 
     def done(self) -> bool:
-        return is_complete(self.output) and (self.marker is None or self.marker.exists())
+        finished = is_complete(self.output) if self.checkpoint else True
+        return finished and (self.marker is None or self.marker.exists())
 
     def command(self) -> str:
         return shlex.join(("cosfly-train", *self.argv))
@@ -58,18 +65,26 @@ def _argv(template: str, **paths: Path | str | int) -> tuple[str, ...]:
 
 
 def ship_steps(
-    out: Path, data: Path, workers: int = 2, v6_view: str = "", round_steps: int = 800
+    out: Path,
+    data: Path,
+    workers: int = 2,
+    v6_view: str = "",
+    round_steps: int = 800,
+    fit_teacher: tuple[str, ...] = (),
 ) -> list[Step]:
     """The chain under run folder ``out``; each step starts from the previous one's output.
 
     ``v6_view`` (e.g. ``160x90``) flies the v6 step's rounds on the model view instead of the
     live 640x360 frames, and ``round_steps`` sets the training steps of each of the three
-    correction rounds: both shorten the chain and both change every weight after them."""
+    correction rounds: both shorten the chain and both change every weight after them.
+    ``fit_teacher`` (``CorrectionConfig`` overrides) relabels the rounds' cache before the
+    fit (the ``relabel`` step); empty: the fit learns the rounds' own labels."""
     sft, v6, rounds = out / "sft-v1", out / "v6", out / "dagger-v8"
+    relabelled = out / "dagger-v8-relabel"
     view = f" --view {shlex.quote(v6_view)}" if v6_view else ""
     last_round = rounds / "round-2"
     learned = "--label-scale 4 --action-loss-only true"
-    return [
+    steps = [
         Step(
             "sft",
             "the paper's recipe: data, CPT, SFT x3, CoT",
@@ -110,6 +125,25 @@ def ship_steps(
             last_round / "checkpoint",
             last_round / "done.json",
         ),
+    ]
+    if fit_teacher:
+        sets = " ".join(f"--set {shlex.quote(item)}" for item in fit_teacher)
+        steps.append(
+            Step(
+                "relabel",
+                "the rounds' decisions labelled again by " + ", ".join(fit_teacher),
+                _argv(
+                    "relabel {run} {dst} " + sets + " --workers {workers}",
+                    run=rounds,
+                    dst=relabelled,
+                    workers=workers,
+                ),
+                relabelled,
+                relabelled / "dagger_config.json",  # written last
+                checkpoint=False,
+            )
+        )
+    steps.append(
         Step(
             "fit",
             "3,000 steps on the whole cache, served at half the residual, one flow step",
@@ -118,13 +152,14 @@ def ship_steps(
                 "--steps-per-round 3000 " + learned + " --export {default} "
                 "--serve-residual-scale 0.5 --serve-flow-steps 1",
                 init=last_round / "checkpoint",
-                cache=rounds,
+                cache=relabelled if fit_teacher else rounds,
                 run=out / "dagger-v8-fit",
                 default=out / "default",
             ),
             out / "default",
-        ),
-    ]
+        )
+    )
+    return steps
 
 
 def run_chain(
@@ -157,7 +192,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="cosfly-train ship",
         description=__doc__.split("\n\n")[0]
         + " Resumable: rerun it to continue; finished steps are skipped.",
-        epilog="Steps: sft (cosfly-train all), v6, rounds, fit (cosfly-train dagger). "
+        epilog="Steps: sft (cosfly-train all), v6, rounds, fit (cosfly-train dagger); with "
+        "--fit-set also relabel (cosfly-train relabel) before the fit. "
         "On 2 free cores, as one command: the defaults 2 h 14 min, --v6-view 160x90 "
         "--round-steps 400 2 h 20 min (docs/training.md).",
     )
@@ -172,6 +208,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "640x360 frames; shorter, different weights (default: live)")  # fmt: skip
     p.add_argument("--round-steps", type=int, default=800,
                    help="training steps of each correction round (default: %(default)s)")  # fmt: skip
+    p.add_argument("--fit-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="relabel the rounds' cache with this CorrectionConfig override before "
+                   "the fit (a relabel step; repeatable; default: none, the fit learns the "
+                   "rounds' own labels)")  # fmt: skip
     p.add_argument("--export", help="copy the final checkpoint here (e.g. checkpoints/default)")
     p.add_argument("--dry-run", action="store_true", help="print the steps still to run and exit")
     return p
@@ -191,8 +231,18 @@ def main(argv: list[str] | None = None) -> int:
             parse_view(args.v6_view)
         except ValueError as err:
             parser.error(f"--v6-view: {err}")
+    fit_teacher = tuple(args.fit_set)
+    if fit_teacher:  # refused now, not after two hours
+        from cosfly_sim.correction import CorrectionConfig
+
+        try:
+            CorrectionConfig().with_overrides(fit_teacher)
+        except ValueError as err:
+            parser.error(f"--fit-set: {err}")
     out = Path(args.out)
-    steps = ship_steps(out, Path(args.data), args.workers, args.v6_view, args.round_steps)
+    steps = ship_steps(
+        out, Path(args.data), args.workers, args.v6_view, args.round_steps, fit_teacher
+    )
     if args.dry_run:
         for step in steps:
             print(f"# {step.name}: {'done' if step.done() else step.what}")
