@@ -1,11 +1,13 @@
 """One-off probe (not in the code): the switch teacher with a causal expert, i.e. the
 expert's DP rebuilt at every decision on the target's constant-velocity forecast from its
 last second (its past only), and the switch criterion scored on that forecast too."""
-import sys, time, json
-import numpy as np
-from cosfly_sim import env as env_mod
+
+import sys
+
+from cosfly_sim.correction import ChunkCorrector
 from cosfly_sim.expert import ExpertPlanner
-from cosfly_sim.correction import ChunkCorrector, CorrectionConfig
+
+from cosfly_sim import env as env_mod
 
 
 class CausalExpert(ExpertPlanner):
@@ -40,4 +42,5 @@ env_mod.TrackingEnv.reset = reset
 
 if __name__ == "__main__":
     from cosfly_policy.closedloop_cli import main
+
     sys.exit(main(sys.argv[1:]))
