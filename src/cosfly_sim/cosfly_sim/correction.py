@@ -90,12 +90,23 @@ class ChunkCorrector:
         """(K, 2) the target's xy over the next K steps (default: the scored ones), at its
         velocity of the last ``motion_s`` seconds (causal), or where it will be
         (``true_future``)."""
-        steps = np.arange(1, (k or len(self.cfg.step_weights)) + 1) * STEP_DT
+        k = k or len(self.cfg.step_weights)
         if self.cfg.true_future:
-            return np.stack([self.planner.target_xy(t + dt) for dt in steps])
+            return self.target_route(t, k)
+        steps = np.arange(1, k + 1) * STEP_DT
         now = self.planner.target_xy(t)
         vel = (now - self.planner.target_xy(t - self.cfg.motion_s)) / self.cfg.motion_s
         return now[None, :] + vel[None, :] * steps[:, None]
+
+    def target_route(self, t: float, k: int) -> np.ndarray:
+        """(K, 2) where the target will really be over the next K steps (not causal)."""
+        return np.stack([self.planner.target_xy(t + j * STEP_DT) for j in range(1, k + 1)])
+
+    @staticmethod
+    def sight_points(tgt: np.ndarray) -> np.ndarray:
+        """(K, 2, 3) the target's centre and head above its xy positions ``tgt`` (K, 2)."""
+        k = len(tgt)
+        return np.stack([np.c_[tgt, np.full(k, TARGET_Z)], np.c_[tgt, np.full(k, HEAD_Z)]], 1)
 
     def scores(self, chunk: np.ndarray, pose: np.ndarray, t: float) -> np.ndarray:
         """(N,) the weighted visibility of each offset's path over the next K steps, less
@@ -110,8 +121,9 @@ class ChunkCorrector:
         path = np.asarray(pose[:3], np.float64) + np.cumsum(chunk[:k, :3], axis=0)  # (K, 3)
         pos = path[None, :, :] + shift[:, None, :]  # (N, K, 3)
         tgt = self.target_forecast(t)
-        goals = np.stack([np.c_[tgt, np.full(k, TARGET_Z)], np.c_[tgt, np.full(k, HEAD_Z)]], 1)
-        goals = np.broadcast_to(goals[None], (len(shift), k, 2, 3)).reshape(-1, 2, 3)
+        goals = np.broadcast_to(self.sight_points(tgt)[None], (len(shift), k, 2, 3)).reshape(
+            -1, 2, 3
+        )
         free = self.planner.rays_free(pos.reshape(-1, 3), goals).mean(1).reshape(-1, k)
         if c.in_view:
             free = free * (self.planner.off_vertical_view(pos, tgt[None]) == 0)
@@ -144,11 +156,8 @@ class ChunkCorrector:
         pose = np.asarray(pose, np.float64)
         path = pose[:3] + np.cumsum(chunk[:, :3], axis=0)  # (H, 3)
         yaws = pose[3] + np.cumsum(chunk[:, 3])
-        steps = np.arange(1, len(chunk) + 1) * STEP_DT
-        tgt = np.stack([self.planner.target_xy(t + dt) for dt in steps])  # (H, 2)
-        goals = np.stack([np.c_[tgt, np.full(len(tgt), TARGET_Z)],
-                          np.c_[tgt, np.full(len(tgt), HEAD_Z)]], 1)  # fmt: skip
-        free = self.planner.rays_free(path, goals).mean(1) >= 0.5
+        tgt = self.target_route(t, len(chunk))  # (H, 2)
+        free = self.planner.rays_free(path, self.sight_points(tgt)).mean(1) >= 0.5
         rel = tgt - path[:, :2]
         bearing = np.abs(wrap_angle(np.arctan2(rel[:, 1], rel[:, 0]) - yaws))
         half_h = self.planner.k.hfov / 2 - math.radians(self.planner.cfg.view_margin_deg)

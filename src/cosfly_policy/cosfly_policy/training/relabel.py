@@ -48,7 +48,9 @@ def decision_stamp(row: int) -> float:
 
 
 def window_velocity(poses: np.ndarray) -> np.ndarray:
-    """(3,) the UAV's velocity at a decision, from its window's last two poses (K, 4)."""
+    """(3,) the UAV's velocity at a decision, from its window's last two poses (K, 4): the
+    cache keeps no velocity, so the expert's chunk here (``expert_switch_steps``) plans from
+    this estimate where the flown teacher used the vehicle's own."""
     from cosfly_sim.limits import FRAME_DT
 
     return (poses[-1, :3].astype(np.float64) - poses[-2, :3]) / FRAME_DT

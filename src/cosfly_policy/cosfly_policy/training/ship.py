@@ -52,7 +52,7 @@ class Step:
     checkpoint: bool = True  # the output is a checkpoint folder (else the marker says done)
 
     def done(self) -> bool:
-        finished = is_complete(self.output) if self.checkpoint else True
+        finished = not self.checkpoint or is_complete(self.output)
         return finished and (self.marker is None or self.marker.exists())
 
     def command(self) -> str:
