@@ -228,3 +228,43 @@ def test_the_switch_teacher_takes_the_experts_chunk_only_where_it_sees_more_step
         assert switch.seen_steps(np.zeros((8, 4)), away, t) == 0
     finally:
         runner.close()
+
+
+def test_the_causal_switch_plans_and_counts_on_the_targets_forecast_walk(suburb_episode):
+    from cosfly_policy.policies.pursuit import PursuitPolicy
+    from cosfly_policy.runner import ClosedLoopRunner
+    from cosfly_policy.training.relabel import decision_stamp, window_velocity
+    from cosfly_sim.expert import ForecastPlanner
+
+    runner = ClosedLoopRunner(render=False)
+    try:
+        run = runner.fly(PursuitPolicy(), suburb_episode, keep=True)
+        env = runner.env
+        config = CorrectionConfig(expert_switch_steps=1, causal_switch=True)
+        with pytest.raises(ValueError, match="sidewalk graph"):
+            ChunkCorrector(env.expert, config)
+        plain = ChunkCorrector(env.expert)
+        switch = ChunkCorrector(env.expert, config, graph=env.world.graph)
+        judge = switch.judge
+        assert isinstance(judge, ForecastPlanner) and judge is not env.expert
+        switched = kept = 0
+        for j, d in enumerate(run.decisions[::3]):
+            row = 3 * j
+            pose, t = d.window.poses[-1].astype(np.float64), decision_stamp(row)
+            velocity = window_velocity(d.window.poses)
+            env.restore_scene(t, pose)
+            prior = d.prediction.chunk.astype(np.float64)
+            out = switch.correct(prior, pose, t, velocity)
+            shifted = plain.correct(prior, pose, t)
+            judge.observe(t)
+            planned = judge.plan(pose, t, len(prior), velocity)
+            seen = switch.seen_steps(shifted, pose, t, judge)
+            if switch.seen_steps(planned, pose, t, judge) - seen >= 1:
+                np.testing.assert_array_equal(out, planned)
+                switched += 1
+            else:
+                np.testing.assert_array_equal(out, shifted)
+                kept += 1
+        assert switched > 0 and kept > 0
+    finally:
+        runner.close()

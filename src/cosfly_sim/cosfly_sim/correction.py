@@ -18,7 +18,9 @@ path stays admissible where it is not clear (``keep_prior_path``: moves for the 
 sight only), the target's true route instead of its forecast (``true_future``: not causal),
 headings turned to the target (``aim_yaw``), the vertical field of view as part of
 seeing it (``in_view``), and the switch teacher (``expert_switch_steps``: the privileged
-expert's own chunk where it sees the target at more step ends; not causal, v16).
+expert's own chunk where it sees the target at more step ends; not causal, v16), made
+causal with ``causal_switch`` (the expert planning on the target's likeliest walk on the
+sidewalk graph, forecast.py, and the switch counted on that walk; v17).
 """
 
 from __future__ import annotations
@@ -28,10 +30,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .expert import TARGET_Z, ExpertPlanner
+from .expert import TARGET_Z, ExpertPlanner, ForecastPlanner
+from .forecast import SidewalkForecast, polyline_points
 from .limits import STEP_DT, UAV_LIMITS, UavLimits, wrap_angle
 from .overrides import apply_overrides
 from .pedestrians import HEAD_Z
+from .world.routes import SidewalkGraph
 
 
 @dataclass(frozen=True)
@@ -61,6 +65,15 @@ class CorrectionConfig:
     # true route) in sight at more of the chunk's step ends than the corrected prior's,
     # by at least this many, label the expert's chunk instead (inf: never).
     expert_switch_steps: float = math.inf
+    # ... made causal: the switch's expert plans on the target's likeliest walk on the
+    # sidewalk graph from its last motion_s seconds (its past and the map only), and the
+    # step ends are counted on that walk, not on where the target will really be.
+    causal_switch: bool = False
+    # ... and counted as an expectation over the target's walks through its next this many
+    # corners, each branch at its probability (0: on its likeliest walk only).
+    switch_corners: int = 0
+    # The causal switch's DP over the next this many lattice layers only (0: to the end).
+    switch_dp_layers: int = 0
 
     def with_overrides(self, items) -> CorrectionConfig:
         """A copy with ``FIELD=VALUE`` strings applied (a grid or weight tuple written
@@ -74,10 +87,19 @@ class ChunkCorrector:
         planner: ExpertPlanner,
         config: CorrectionConfig = CorrectionConfig(),
         limits: UavLimits = UAV_LIMITS,
+        graph: SidewalkGraph | None = None,
     ) -> None:
         self.planner = planner
         self.cfg = config
         self.limits = limits
+        # Who plans the switch's chunk and says where the target will be for its count.
+        self.judge = planner
+        if config.causal_switch:
+            if graph is None:
+                raise ValueError("causal_switch needs the map's sidewalk graph")
+            self.judge = ForecastPlanner(
+                planner, SidewalkForecast(graph), config.motion_s, config.switch_dp_layers or None
+            )
         self.offsets = np.array(
             [(a, lat, dz) for a in config.along_m for lat in config.lateral_m
              for dz in config.vertical_m], np.float64)  # fmt: skip
@@ -98,9 +120,11 @@ class ChunkCorrector:
         vel = (now - self.planner.target_xy(t - self.cfg.motion_s)) / self.cfg.motion_s
         return now[None, :] + vel[None, :] * steps[:, None]
 
-    def target_route(self, t: float, k: int) -> np.ndarray:
-        """(K, 2) where the target will really be over the next K steps (not causal)."""
-        return np.stack([self.planner.target_xy(t + j * STEP_DT) for j in range(1, k + 1)])
+    def target_route(self, t: float, k: int, planner: ExpertPlanner | None = None) -> np.ndarray:
+        """(K, 2) where the target will really be over the next K steps (not causal), or
+        where ``planner`` (a ForecastPlanner) says it will be."""
+        planner = planner or self.planner
+        return np.stack([planner.target_xy(t + j * STEP_DT) for j in range(1, k + 1)])
 
     @staticmethod
     def sight_points(tgt: np.ndarray) -> np.ndarray:
@@ -139,30 +163,60 @@ class ChunkCorrector:
     ) -> np.ndarray:
         """(H, 4) the chunk shifted by the best offset (not shifted if none is clear), its
         headings turned to the target with ``aim_yaw``; or the expert's chunk from ``pose``
-        and ``velocity`` (3,) where ``expert_switch_steps`` says it sees more."""
+        and ``velocity`` (3,) where ``expert_switch_steps`` says it sees more (counted on
+        the target's route, or on its forecast walk with ``causal_switch``)."""
         out = self._shifted(chunk, pose, t)
-        if math.isfinite(self.cfg.expert_switch_steps):
-            pose = np.asarray(pose, np.float64)
-            expert = self.planner.plan(pose, t, len(out), velocity)
-            gain = self.seen_steps(expert, pose, t) - self.seen_steps(out, pose, t)
-            if gain >= self.cfg.expert_switch_steps:
-                return expert
+        need = self.cfg.expert_switch_steps
+        if not math.isfinite(need):
+            return out
+        pose, judge = np.asarray(pose, np.float64), self.judge
+        if isinstance(judge, ForecastPlanner):
+            judge.observe(t)
+        seen = self.switch_count(out, pose, t)
+        if seen > len(out) - need:  # no room left to see more by that many: skip the plan
+            return out
+        expert = judge.plan(pose, t, len(out), velocity)
+        if self.switch_count(expert, pose, t) - seen >= need:
+            return expert
         return out
 
-    def seen_steps(self, chunk: np.ndarray, pose: np.ndarray, t: float) -> int:
-        """How many of ``chunk``'s step ends see the target where it will really be: rays to
-        its centre and head free, inside the vertical view and the horizontal field of view
-        (the chunk's own headings)."""
+    def switch_count(self, chunk: np.ndarray, pose: np.ndarray, t: float) -> float:
+        """The step ends the switch counts for ``chunk``: seen on the target's route, on its
+        likeliest walk (``causal_switch``), or expected over its walks through the next
+        ``switch_corners`` corners."""
+        judge, corners = self.judge, self.cfg.switch_corners
+        if not isinstance(judge, ForecastPlanner) or corners <= 0:
+            return self.seen_steps(chunk, pose, t, judge)
+        now = self.planner.target_xy(t)
+        vel = (now - self.planner.target_xy(t - self.cfg.motion_s)) / self.cfg.motion_s
+        walks = judge.forecast.walks(now, vel, corners)
+        if not walks:
+            return self.seen_steps(chunk, pose, t, judge)
+        ahead = float(np.hypot(*vel)) * np.arange(1, len(chunk) + 1) * STEP_DT
+        return sum(
+            p * float(self.seen_mask(chunk, pose, polyline_points(w, ahead)).sum())
+            for p, w in walks
+        )
+
+    def seen_steps(
+        self, chunk: np.ndarray, pose: np.ndarray, t: float, planner: ExpertPlanner | None = None
+    ) -> int:
+        """How many of ``chunk``'s step ends see the target where it will really be (or
+        where ``planner`` forecasts it): rays to its centre and head free, inside the
+        vertical view and the horizontal field of view (the chunk's own headings)."""
+        return int(self.seen_mask(chunk, pose, self.target_route(t, len(chunk), planner)).sum())
+
+    def seen_mask(self, chunk: np.ndarray, pose: np.ndarray, tgt: np.ndarray) -> np.ndarray:
+        """(H,) which of ``chunk``'s step ends see the target at ``tgt`` (H, 2)."""
         pose = np.asarray(pose, np.float64)
         path = pose[:3] + np.cumsum(chunk[:, :3], axis=0)  # (H, 3)
         yaws = pose[3] + np.cumsum(chunk[:, 3])
-        tgt = self.target_route(t, len(chunk))  # (H, 2)
         free = self.planner.rays_free(path, self.sight_points(tgt)).mean(1) >= 0.5
         rel = tgt - path[:, :2]
         bearing = np.abs(wrap_angle(np.arctan2(rel[:, 1], rel[:, 0]) - yaws))
         half_h = self.planner.k.hfov / 2 - math.radians(self.planner.cfg.view_margin_deg)
         inside = (self.planner.off_vertical_view(path, tgt) == 0) & (bearing < half_h)
-        return int((free & inside).sum())
+        return free & inside
 
     def _shifted(self, chunk: np.ndarray, pose: np.ndarray, t: float) -> np.ndarray:
         out = np.asarray(chunk, np.float64).copy()

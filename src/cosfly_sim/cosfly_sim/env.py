@@ -188,7 +188,7 @@ class TrackingEnv:
             self.intrinsics,
             planned_frames=spec.planned_frames,
         )
-        self.corrector = ChunkCorrector(self.expert, self.correction)
+        self.corrector = ChunkCorrector(self.expert, self.correction, graph=world.graph)
         self.frame_index = 0
         self.step_index = 0
         self.done = False

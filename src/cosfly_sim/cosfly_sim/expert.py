@@ -35,6 +35,7 @@ import numpy as np
 import pybullet as pb
 
 from .camera import CameraIntrinsics
+from .forecast import SidewalkForecast
 from .limits import (
     ACTION_HORIZON,
     FRAME_DT,
@@ -261,11 +262,18 @@ class ExpertPlanner:
                 np.minimum.at(best, ia, total.min(axis=2))
         return np.where(np.isfinite(best), best, 1e3)
 
-    def _build(self) -> None:
+    def _build(self, first: int = 0, count: int | None = None) -> None:
+        """V over the lattice layers ``first`` to ``first + count`` (default: all of the
+        episode's); layers before ``first`` are left empty."""
         c = self.cfg
         heights = np.asarray(c.heights)
         layers = self.planned_frames // FRAMES_PER_STEP + c.extra_layers
-        points = [self._layer_points(self.layer_time(k)) for k in range(layers)]
+        if count is not None:
+            layers = min(layers, first + count)
+        empty = (np.zeros((0, 2)), np.zeros((0, len(heights)), bool))
+        points = [
+            self._layer_points(self.layer_time(k)) if k >= first else empty for k in range(layers)
+        ]
 
         def node_cost(k: int) -> np.ndarray:
             xy, valid = points[k]
@@ -412,3 +420,59 @@ class ExpertPlanner:
             cand[best, 2] = min(z, self.limits.max_altitude)
         p = cand[best]
         return np.array([p[0], p[1], p[2], math.atan2(tgt[1] - p[1], tgt[0] - p[0])])
+
+
+class ForecastPlanner(ExpertPlanner):
+    """The expert planning causally: up to the decision's time the target is where it
+    walked (its past), beyond it where a forecast (forecast.py: its likeliest walk on the
+    sidewalk graph, from its last ``motion_s`` seconds of motion) says; the DP is rebuilt at
+    every ``plan``, on this decision's forecast, from the next layer to the episode's end
+    (or over the next ``dp_layers`` only, about 1.8x faster)."""
+
+    def __init__(
+        self,
+        base: ExpertPlanner,
+        forecast: SidewalkForecast,
+        motion_s: float = 1.0,
+        dp_layers: int | None = None,
+    ):
+        super().__init__(
+            base.client,
+            base.heightmap,
+            base.target,
+            (base.road_x, base.road_y),
+            base.k,
+            base.planned_frames,
+            base.limits,
+            base.cfg,
+        )
+        self.forecast = forecast
+        self.motion_s = motion_s
+        self.dp_layers = dp_layers
+        self._now: float | None = None
+        self._ahead = None  # seconds ahead (T,) -> (T, 2) positions, from the last observe
+
+    def observe(self, t_now: float) -> None:
+        """Draw the forecast at the decision time ``t_now`` from the target's past."""
+        self._now = None
+        xy = self.target_xy(t_now)
+        vel = (xy - self.target_xy(t_now - self.motion_s)) / self.motion_s
+        self._ahead = self.forecast.track(xy, vel)
+        self._now = t_now
+
+    def target_xy(self, t: float) -> np.ndarray:
+        if self._now is None or t <= self._now:
+            return super().target_xy(t)
+        return self._ahead(np.array([t - self._now]))[0]
+
+    def plan(
+        self,
+        pose: np.ndarray,
+        t_now: float,
+        horizon: int = ACTION_HORIZON,
+        velocity: np.ndarray | None = None,
+    ) -> np.ndarray:
+        if self._now != t_now:
+            self.observe(t_now)
+        self._build(first=int(round((t_now - PREROLL_S) / STEP_DT)) + 1, count=self.dp_layers)
+        return super().plan(pose, t_now, horizon, velocity)

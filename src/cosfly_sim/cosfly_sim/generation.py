@@ -11,7 +11,7 @@ from .env import TrackingEnv, expert_rollout, target_appearance
 from .episode import GRADES, EpisodeSpec, grade, occ_streak_seconds
 from .expert import ExpertPlanner
 from .limits import FRAME_DT
-from .world.routes import RouteWalker, sample_route
+from .world.routes import TARGET_CROSSING_PROB, RouteWalker, sample_route
 from .world.scene import prop_boxes
 
 MAX_OCC_RATE = 0.70
@@ -86,7 +86,7 @@ def sample_spec(
         world.graph,
         rng,
         walk,
-        crossing_prob=float(rng.uniform(0.2, 0.6)),
+        crossing_prob=float(rng.uniform(*TARGET_CROSSING_PROB)),
         inner_bias=world.layout.params.blocks,
     )
     if route_choices > 1:

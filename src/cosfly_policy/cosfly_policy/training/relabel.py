@@ -81,7 +81,9 @@ def relabel_shard(
     arrays = {k: np.load(shard / f"{k}.npy") for k in RAW_ARRAYS}
     chunk = np.load(shard / "chunk.npy")
     env.reset(spec)
-    own, new = ChunkCorrector(env.expert, source), ChunkCorrector(env.expert, variant)
+    graph = env.world.graph
+    own = ChunkCorrector(env.expert, source, graph=graph)
+    new = ChunkCorrector(env.expert, variant, graph=graph)
     labels = arrays["raw_expert"].copy()
     counts = {"decisions": len(labels), "changed": 0, "kept": 0}
     for j in range(len(labels)):

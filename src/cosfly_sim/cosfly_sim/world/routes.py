@@ -15,6 +15,9 @@ from .layout import CityLayout
 
 Node = tuple[int, int, int]  # block i, block j, corner 0..3 (SW, SE, NE, NW)
 
+# The suites draw each target's crossing probability from this range (generation.py).
+TARGET_CROSSING_PROB = (0.2, 0.6)
+
 
 @dataclass
 class SidewalkGraph:
