@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from cosfly_sim.correction import ChunkCorrector, CorrectionConfig
-from cosfly_sim.limits import FRAME_DT, UAV_LIMITS
+from cosfly_sim.limits import FRAME_DT, STEP_DT, UAV_LIMITS
 
 
 @pytest.fixture(scope="module")
@@ -235,6 +237,7 @@ def test_the_causal_switch_plans_and_counts_on_the_targets_forecast_walk(suburb_
     from cosfly_policy.runner import ClosedLoopRunner
     from cosfly_policy.training.relabel import decision_stamp, window_velocity
     from cosfly_sim.expert import ForecastPlanner
+    from cosfly_sim.forecast import polyline_points
 
     runner = ClosedLoopRunner(render=False)
     try:
@@ -247,7 +250,10 @@ def test_the_causal_switch_plans_and_counts_on_the_targets_forecast_walk(suburb_
         switch = ChunkCorrector(env.expert, config, graph=env.world.graph)
         judge = switch.judge
         assert isinstance(judge, ForecastPlanner) and judge is not env.expert
-        switched = kept = 0
+        hedged = ChunkCorrector(
+            env.expert, replace(config, switch_corners=2), graph=env.world.graph
+        )
+        switched = kept = hedged_counts = 0
         for j, d in enumerate(run.decisions[::3]):
             row = 3 * j
             pose, t = d.window.poses[-1].astype(np.float64), decision_stamp(row)
@@ -265,6 +271,17 @@ def test_the_causal_switch_plans_and_counts_on_the_targets_forecast_walk(suburb_
             else:
                 np.testing.assert_array_equal(out, shifted)
                 kept += 1
-        assert switched > 0 and kept > 0
+            # Over the branches the count is an expectation: between its walks' counts.
+            now = env.expert.target_xy(t)
+            walks = judge.forecast.walks(now, now - env.expert.target_xy(t - 1.0), 2)
+            if walks:
+                ahead = np.hypot(*(now - env.expert.target_xy(t - 1.0))) * STEP_DT * np.arange(1, 9)
+                each = [
+                    hedged.seen_mask(shifted, pose, polyline_points(w, ahead)).sum()
+                    for _, w in walks
+                ]
+                assert min(each) - 1e-9 <= hedged.switch_count(shifted, pose, t) <= max(each) + 1e-9
+                hedged_counts += 1
+        assert switched > 0 and kept > 0 and hedged_counts > 0
     finally:
         runner.close()
