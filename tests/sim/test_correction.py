@@ -187,12 +187,24 @@ def test_the_teacher_variants_aim_at_the_target_see_its_true_route_and_its_view(
         runner.close()
 
 
+def replayed(run, env, every: int):
+    """(pose, time, velocity, prior chunk) of every ``every``-th decision of a kept run, the
+    scene put back as it was then."""
+    from cosfly_policy.training.relabel import decision_stamp, window_velocity
+
+    for row in range(0, len(run.decisions), every):
+        d = run.decisions[row]
+        pose, t = d.window.poses[-1].astype(np.float64), decision_stamp(row)
+        env.restore_scene(t, pose)
+        yield pose, t, window_velocity(d.window.poses), d.prediction.chunk.astype(np.float64)
+
+
 def test_the_switch_teacher_takes_the_experts_chunk_only_where_it_sees_more_steps(
     suburb_episode,
 ):
     from cosfly_policy.policies.pursuit import PursuitPolicy
     from cosfly_policy.runner import ClosedLoopRunner
-    from cosfly_policy.training.relabel import decision_stamp, window_velocity
+    from cosfly_policy.training.relabel import decision_stamp
 
     runner = ClosedLoopRunner(render=False)
     try:
@@ -203,12 +215,7 @@ def test_the_switch_teacher_takes_the_experts_chunk_only_where_it_sees_more_step
         switch = ChunkCorrector(planner, CorrectionConfig(expert_switch_steps=1))
         assert not np.isfinite(CorrectionConfig().expert_switch_steps)  # off by default
         switched = kept = 0
-        for j, d in enumerate(run.decisions[::3]):
-            row = 3 * j
-            pose, t = d.window.poses[-1].astype(np.float64), decision_stamp(row)
-            velocity = window_velocity(d.window.poses)
-            env.restore_scene(t, pose)
-            prior = d.prediction.chunk.astype(np.float64)
+        for pose, t, velocity, prior in replayed(run, env, every=3):
             shifted = plain.correct(prior, pose, t)
             expert = planner.plan(pose, t, len(prior), velocity)
             out = switch.correct(prior, pose, t, velocity)
@@ -235,7 +242,6 @@ def test_the_switch_teacher_takes_the_experts_chunk_only_where_it_sees_more_step
 def test_the_causal_switch_plans_and_counts_on_the_targets_forecast_walk(suburb_episode):
     from cosfly_policy.policies.pursuit import PursuitPolicy
     from cosfly_policy.runner import ClosedLoopRunner
-    from cosfly_policy.training.relabel import decision_stamp, window_velocity
     from cosfly_sim.expert import ForecastPlanner
     from cosfly_sim.forecast import polyline_points
 
@@ -254,12 +260,7 @@ def test_the_causal_switch_plans_and_counts_on_the_targets_forecast_walk(suburb_
             env.expert, replace(config, switch_corners=2), graph=env.world.graph
         )
         switched = kept = hedged_counts = 0
-        for j, d in enumerate(run.decisions[::3]):
-            row = 3 * j
-            pose, t = d.window.poses[-1].astype(np.float64), decision_stamp(row)
-            velocity = window_velocity(d.window.poses)
-            env.restore_scene(t, pose)
-            prior = d.prediction.chunk.astype(np.float64)
+        for pose, t, velocity, prior in replayed(run, env, every=3):
             out = switch.correct(prior, pose, t, velocity)
             shifted = plain.correct(prior, pose, t)
             judge.observe(t)
