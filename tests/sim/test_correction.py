@@ -250,7 +250,7 @@ def test_the_causal_switch_plans_and_counts_on_the_targets_forecast_walk(suburb_
         run = runner.fly(PursuitPolicy(), suburb_episode, keep=True)
         env = runner.env
         config = CorrectionConfig(expert_switch_steps=1, causal_switch=True)
-        with pytest.raises(ValueError, match="sidewalk graph"):
+        with pytest.raises(ValueError, match="need the map.s sidewalk graph"):
             ChunkCorrector(env.expert, config)
         plain = ChunkCorrector(env.expert)
         switch = ChunkCorrector(env.expert, config, graph=env.world.graph)

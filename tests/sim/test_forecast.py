@@ -88,3 +88,17 @@ def test_the_forecast_planner_never_reads_the_targets_route_ahead(corner_env):
     chunk = causal_a.plan(pose, t, 8)
     np.testing.assert_array_equal(chunk, causal_b.plan(pose, t, 8))
     assert chunk.shape == (8, 4) and np.all(np.isfinite(chunk))
+
+
+def test_the_correction_teacher_scores_on_the_sidewalk_forecast_when_asked(corner_env):
+    from cosfly_sim.correction import ChunkCorrector, CorrectionConfig
+    from cosfly_sim.limits import STEP_DT
+
+    expert, graph = corner_env.expert, corner_env.world.graph
+    with pytest.raises(ValueError, match="sidewalk graph"):
+        ChunkCorrector(expert, CorrectionConfig(sidewalk_forecast=True))
+    walked = ChunkCorrector(expert, CorrectionConfig(sidewalk_forecast=True), graph=graph)
+    straight = ChunkCorrector(expert, CorrectionConfig(), graph=graph)
+    truth = np.stack([expert.target_xy(10.0 + j * STEP_DT) for j in range(1, 9)])
+    np.testing.assert_allclose(walked.target_forecast(10.0, 8), truth, atol=0.05)
+    assert np.linalg.norm(straight.target_forecast(10.0, 8)[-1] - truth[-1]) > 10.0

@@ -55,6 +55,9 @@ class CorrectionConfig:
     # Score the offsets against where the target will really be (its route is known to the
     # simulator), not its constant-velocity forecast: a non-causal teacher.
     true_future: bool = False
+    # Score them against the target's likeliest walk on the sidewalk graph (forecast.py)
+    # instead of its constant-velocity forecast: causal, the map and its past only.
+    sidewalk_forecast: bool = False
     # Turn each step's heading to the target's forecast position seen from the shifted
     # path (within the yaw rate), instead of keeping the prior's headings.
     aim_yaw: bool = False
@@ -92,13 +95,15 @@ class ChunkCorrector:
         self.planner = planner
         self.cfg = config
         self.limits = limits
+        needs_graph = config.causal_switch or config.sidewalk_forecast
+        if needs_graph and graph is None:
+            raise ValueError("causal_switch and sidewalk_forecast need the map's sidewalk graph")
+        self.forecast = SidewalkForecast(graph) if needs_graph else None
         # Who plans the switch's chunk and says where the target will be for its count.
         self.judge = planner
         if config.causal_switch:
-            if graph is None:
-                raise ValueError("causal_switch needs the map's sidewalk graph")
             self.judge = ForecastPlanner(
-                planner, SidewalkForecast(graph), config.motion_s, config.switch_dp_layers or None
+                planner, self.forecast, config.motion_s, config.switch_dp_layers or None
             )
         self.offsets = np.array(
             [(a, lat, dz) for a in config.along_m for lat in config.lateral_m
@@ -110,14 +115,16 @@ class ChunkCorrector:
 
     def target_forecast(self, t: float, k: int | None = None) -> np.ndarray:
         """(K, 2) the target's xy over the next K steps (default: the scored ones), at its
-        velocity of the last ``motion_s`` seconds (causal), or where it will be
-        (``true_future``)."""
+        velocity of the last ``motion_s`` seconds (causal), along its likeliest walk at that
+        speed (``sidewalk_forecast``; causal), or where it will be (``true_future``)."""
         k = k or len(self.cfg.step_weights)
         if self.cfg.true_future:
             return self.target_route(t, k)
         steps = np.arange(1, k + 1) * STEP_DT
         now = self.planner.target_xy(t)
         vel = (now - self.planner.target_xy(t - self.cfg.motion_s)) / self.cfg.motion_s
+        if self.forecast is not None and self.cfg.sidewalk_forecast:
+            return self.forecast.track(now, vel)(steps)
         return now[None, :] + vel[None, :] * steps[:, None]
 
     def target_route(self, t: float, k: int, planner: ExpertPlanner | None = None) -> np.ndarray:
