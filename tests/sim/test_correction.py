@@ -286,3 +286,36 @@ def test_the_causal_switch_plans_and_counts_on_the_targets_forecast_walk(suburb_
         assert switched > 0 and kept > 0 and hedged_counts > 0
     finally:
         runner.close()
+
+
+def test_a_skipped_switch_plan_still_builds_the_experts_value_where_it_would_have(
+    suburb_episode,
+):
+    """The expert's value sees the walkers where they are when it is built, so the switch,
+    which skips plans that cannot gain, must still build it at the first decision."""
+    from cosfly_policy.policies.pursuit import PursuitPolicy
+    from cosfly_policy.runner import ClosedLoopRunner
+    from cosfly_sim.expert import ExpertPlanner
+
+    runner = ClosedLoopRunner(render=False)
+    try:
+        run = runner.fly(PursuitPolicy(), suburb_episode, keep=True)
+        env, e = runner.env, runner.env.expert
+
+        def fresh() -> ExpertPlanner:
+            return ExpertPlanner(e.client, e.heightmap, e.target, (e.road_x, e.road_y), e.k,
+                                 e.planned_frames)  # fmt: skip
+
+        decisions = replayed(run, env, every=12)  # 0, then 12, each with its scene put back
+        skipped, planned, late = fresh(), fresh(), fresh()
+        pose, t, velocity, prior = next(decisions)
+        never = ChunkCorrector(skipped, CorrectionConfig(expert_switch_steps=9))  # > 8 steps
+        np.testing.assert_array_equal(never.correct(prior, pose, t, velocity),
+                                      ChunkCorrector(e).correct(prior, pose, t))  # fmt: skip
+        planned.plan(pose, t, 8, velocity)
+        pose, t, velocity, _ = next(decisions)
+        chunk = skipped.plan(pose, t, 8, velocity)
+        np.testing.assert_array_equal(chunk, planned.plan(pose, t, 8, velocity))
+        assert not np.allclose(chunk, late.plan(pose, t, 8, velocity), atol=1e-3)
+    finally:
+        runner.close()

@@ -179,6 +179,8 @@ class ChunkCorrector:
         pose, judge = np.asarray(pose, np.float64), self.judge
         if isinstance(judge, ForecastPlanner):
             judge.observe(t)
+        else:  # the privileged expert's V, built where the first plan would have been
+            judge.ensure_value()
         seen = self.switch_count(out, pose, t)
         if seen > len(out) - need:  # no room left to see more by that many: skip the plan
             return out

@@ -290,6 +290,13 @@ class ExpertPlanner:
         self._lattice = [self._flatten(xy, valid, heights) for xy, valid in points]
         self._value = [v[valid] for v, (_, valid) in zip(grid_value, points, strict=True)]
 
+    def ensure_value(self) -> None:
+        """Build V now if it is not built yet. Its ray tests see the walkers where they are
+        at the time, so V depends on when it is first built: a caller that may skip plans
+        builds it where it would first have planned."""
+        if self._value is None:
+            self._build()
+
     def _soft_value(self, k: int, pos: np.ndarray) -> np.ndarray:
         """(N,) V_k looked up softly at positions (N, 3): min over nodes of V + w_snap*dist."""
         c = self.cfg
@@ -324,8 +331,7 @@ class ExpertPlanner:
     ) -> np.ndarray:
         """(horizon, 4) world-frame deltas (dx, dy, dz, dyaw) from ``pose`` at ``t_now``
         with the vehicle's current ``velocity`` (3,) (zero if not given)."""
-        if self._value is None:
-            self._build()
+        self.ensure_value()
         pose = np.asarray(pose, dtype=np.float64)
         pos, yaw = pose[:3].copy(), float(pose[3])
         vel = np.zeros(3) if velocity is None else np.asarray(velocity, dtype=np.float64).copy()
