@@ -121,8 +121,7 @@ class ChunkCorrector:
         if self.cfg.true_future:
             return self.target_route(t, k)
         steps = np.arange(1, k + 1) * STEP_DT
-        now = self.planner.target_xy(t)
-        vel = (now - self.planner.target_xy(t - self.cfg.motion_s)) / self.cfg.motion_s
+        now, vel = self.planner.target_motion(t, self.cfg.motion_s)
         if self.forecast is not None and self.cfg.sidewalk_forecast:
             return self.forecast.track(now, vel)(steps)
         return now[None, :] + vel[None, :] * steps[:, None]
@@ -196,8 +195,7 @@ class ChunkCorrector:
         judge, corners = self.judge, self.cfg.switch_corners
         if not isinstance(judge, ForecastPlanner) or corners <= 0:
             return self.seen_steps(chunk, pose, t, judge)
-        now = self.planner.target_xy(t)
-        vel = (now - self.planner.target_xy(t - self.cfg.motion_s)) / self.cfg.motion_s
+        now, vel = self.planner.target_motion(t, self.cfg.motion_s)
         walks = judge.forecast.walks(now, vel, corners)
         if not walks:
             return self.seen_steps(chunk, pose, t, judge)

@@ -113,6 +113,12 @@ class ExpertPlanner:
         x, y, _, _, _ = self.target.pose(t)
         return np.array([x, y])
 
+    def target_motion(self, t: float, motion_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(xy (2,), velocity (2,)): where the target is at ``t`` and its mean velocity over
+        the last ``motion_s`` seconds (its past only)."""
+        xy = self.target_xy(t)
+        return xy, (xy - self.target_xy(t - motion_s)) / motion_s
+
     def trail_point(self, t: float) -> np.ndarray:
         """(2,) the route point one stand-off behind the target at time t, moved across
         to the centre line of the road beside it: the freest corridor of the street."""
@@ -461,9 +467,7 @@ class ForecastPlanner(ExpertPlanner):
     def observe(self, t_now: float) -> None:
         """Draw the forecast at the decision time ``t_now`` from the target's past."""
         self._now = None
-        xy = self.target_xy(t_now)
-        vel = (xy - self.target_xy(t_now - self.motion_s)) / self.motion_s
-        self._ahead = self.forecast.track(xy, vel)
+        self._ahead = self.forecast.track(*self.target_motion(t_now, self.motion_s))
         self._now = t_now
 
     def target_xy(self, t: float) -> np.ndarray:

@@ -19,7 +19,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .world.routes import TARGET_CROSSING_PROB, Node, SidewalkGraph
+from .world.routes import TARGET_CROSSING_PROB, Node, SidewalkGraph, branch_probabilities
 
 MIN_SPEED = 0.2  # m/s: slower than this the target stands (a stop) and stays put
 MAX_OFF_EDGE_M = 3.0  # farther than this from every walking line: not on the graph
@@ -44,15 +44,7 @@ class SidewalkForecast:
     def branches(self, prev: Node, node: Node) -> dict[Node, float]:
         """The next nodes after walking ``prev`` -> ``node`` and their probabilities, as
         the route sampler draws them (no U-turn; empty at a dead end)."""
-        g = self.graph
-        options = [n for n in g.neighbours[node] if n != prev]
-        crossings = [n for n in options if g.crossing(node, n)]
-        along = [n for n in options if not g.crossing(node, n)] or options
-        p_along = 1.0 - self.crossing_prob if crossings else 1.0
-        prob = {n: p_along / len(along) for n in along}
-        for n in crossings:
-            prob[n] = prob.get(n, 0.0) + self.crossing_prob / len(crossings)
-        return prob
+        return branch_probabilities(self.graph, prev, node, self.crossing_prob)
 
     def branch(self, prev: Node, node: Node) -> Node | None:
         """The likeliest next node after walking ``prev`` -> ``node`` (ties: the

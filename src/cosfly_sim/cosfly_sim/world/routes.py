@@ -57,6 +57,28 @@ def sidewalk_graph(layout: CityLayout) -> SidewalkGraph:
     return SidewalkGraph(points, neighbours)
 
 
+def next_options(graph: SidewalkGraph, prev: Node, cur: Node) -> tuple[list[Node], list[Node]]:
+    """(crossings, along): where a walker at ``cur`` coming from ``prev`` may go next, no
+    U-turns; ``along`` (around the block) is every option where a corner has no ring
+    neighbour left."""
+    options = [n for n in graph.neighbours[cur] if n != prev]
+    crossings = [n for n in options if graph.crossing(cur, n)]
+    along = [n for n in options if not graph.crossing(cur, n)]
+    return crossings, along or options
+
+
+def branch_probabilities(
+    graph: SidewalkGraph, prev: Node, cur: Node, crossing_prob: float
+) -> dict[Node, float]:
+    """Each next node's probability under ``sample_route``'s draw (empty at a dead end)."""
+    crossings, along = next_options(graph, prev, cur)
+    p_along = 1.0 - crossing_prob if crossings else 1.0
+    prob = {n: p_along / len(along) for n in along}
+    for n in crossings:
+        prob[n] = prob.get(n, 0.0) + crossing_prob / len(crossings)
+    return prob
+
+
 def sample_route(
     graph: SidewalkGraph,
     rng: np.random.Generator,
@@ -85,10 +107,8 @@ def sample_route(
     route = [tuple(first.tolist()), graph.points[cur]]
     total = float(np.linalg.norm(b - first))
     while total < length:
-        options = [n for n in graph.neighbours[cur] if n != prev]
-        crossings = [n for n in options if graph.crossing(cur, n)]
-        along = [n for n in options if not graph.crossing(cur, n)]
-        pool = crossings if crossings and rng.random() < crossing_prob else along or options
+        crossings, along = next_options(graph, prev, cur)
+        pool = crossings if crossings and rng.random() < crossing_prob else along
         nxt = pool[int(rng.integers(len(pool)))]
         total += math.dist(graph.points[cur], graph.points[nxt])
         route.append(graph.points[nxt])
