@@ -20,6 +20,7 @@ import sys
 import time
 
 import rclpy
+from cosfly_sim.ros_spin import spin_until_shutdown
 from cosfly_sim.topics import (
     TOPIC_EVAL,
     TOPIC_OUTPUT,
@@ -130,9 +131,7 @@ def main(args=None) -> None:
     node = None
     try:
         node = EvaluatorNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-        pass
+        spin_until_shutdown(node)
     except (ValueError, OSError) as exc:  # a bad parameter or an unwritable report path
         print(f"evaluator: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from exc

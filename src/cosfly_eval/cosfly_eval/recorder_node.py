@@ -31,8 +31,8 @@ import time
 
 import rclpy
 from cosfly_sim.ros_logging import route_to_ros
+from cosfly_sim.ros_spin import spin_until_shutdown
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -234,9 +234,7 @@ def main(args: list[str] | None = None) -> int:
     rclpy.init(args=args)
     node = RecorderNode()
     try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        spin_until_shutdown(node)
     finally:
         node.shutdown()
         node.destroy_node()

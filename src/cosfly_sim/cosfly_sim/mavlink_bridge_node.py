@@ -32,6 +32,7 @@ from cosfly_sim.mavlink.bridge import (
 )
 from cosfly_sim.mavlink.pose import VehiclePose
 from cosfly_sim.ros_logging import route_to_ros
+from cosfly_sim.ros_spin import spin_until_shutdown
 from cosfly_sim.topics import TOPIC_CMD, TOPIC_POSE
 
 DIAGNOSTIC_NAME = "cosfly/mavlink_bridge"
@@ -145,9 +146,7 @@ def main(args=None) -> None:
         rclpy.try_shutdown()
         raise SystemExit(2) from None
     try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-        pass
+        spin_until_shutdown(node)
     finally:
         node.destroy_node()
         if rclpy.ok():
