@@ -98,6 +98,35 @@ def test_the_shortening_knobs_reach_only_the_steps_they_name(tmp_path):
     }
 
 
+def test_the_student_prior_reaches_the_rounds_and_the_fit_not_the_v6_step(tmp_path):
+    from cosfly_policy.training.dagger import DaggerConfig, build_parser
+
+    def parsed(**knobs):
+        steps = ship_steps(tmp_path / "ship", tmp_path / "data", **knobs)
+        return [vars(build_parser().parse_args(list(s.argv[1:]))) for s in steps[1:]]
+
+    v6, rounds, fit = parsed()
+    no_open = parsed(prior=("open_streets=false", "standoff_m=16"))
+    assert no_open[0] == v6  # v3's prior, whatever the student flies later
+    for default, changed in zip((rounds, fit), no_open[1:], strict=True):
+        prior = DaggerConfig(prior_overrides=changed["prior_overrides"]).prior_config()
+        assert not prior.open_streets and prior.standoff_m == 16
+        assert {k: v for k, v in changed.items() if k != "prior_overrides"} == {
+            k: v for k, v in default.items() if k != "prior_overrides"
+        }
+
+
+def test_a_malformed_prior_override_is_refused_before_any_step(tmp_path, capsys):
+    from cosfly_policy.training.ship import main
+
+    with pytest.raises(SystemExit) as stop:
+        main(["--out", str(tmp_path / "ship"), "--prior-set", "no_such_field=1"])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert "--prior-set" in err and "no_such_field" in err
+    assert not (tmp_path / "ship").exists()
+
+
 def test_a_rerun_skips_finished_steps_and_resumes_the_first_unfinished(tmp_path):
     steps = ship_steps(tmp_path / "ship", tmp_path / "data", fit_teacher=("w_offset=0.01",))
     finish(steps[0])

@@ -71,6 +71,7 @@ def ship_steps(
     v6_view: str = "",
     round_steps: int = 800,
     fit_teacher: tuple[str, ...] = (),
+    prior: tuple[str, ...] = (),
 ) -> list[Step]:
     """The chain under run folder ``out``; each step starts from the previous one's output.
 
@@ -78,12 +79,16 @@ def ship_steps(
     live 640x360 frames, and ``round_steps`` sets the training steps of each of the three
     correction rounds: both shorten the chain and both change every weight after them.
     ``fit_teacher`` (``CorrectionConfig`` overrides) relabels the rounds' cache before the
-    fit (the ``relabel`` step); empty: the fit learns the rounds' own labels."""
+    fit (the ``relabel`` step); empty: the fit learns the rounds' own labels. ``prior``
+    (``PursuitConfig`` overrides) is the student's prior from the correction rounds on, in
+    the rounds' flights, their labels and the export (the v6 step keeps v3's)."""
     sft, v6, rounds = out / "sft-v1", out / "v6", out / "dagger-v8"
     relabelled = out / "dagger-v8-relabel"
     view = f" --view {shlex.quote(v6_view)}" if v6_view else ""
     last_round = rounds / "round-2"
     learned = "--label-scale 4 --action-loss-only true"
+    if prior:
+        learned += " --prior-overrides " + shlex.quote(",".join(prior))
     steps = [
         Step(
             "sft",
@@ -212,6 +217,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="relabel the rounds' cache with this CorrectionConfig override before "
                    "the fit (a relabel step; repeatable; default: none, the fit learns the "
                    "rounds' own labels)")  # fmt: skip
+    p.add_argument("--prior-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="the student's pursuit prior from the correction rounds on (a "
+                   "PursuitConfig override, e.g. open_streets=false; repeatable; default: "
+                   "the shipped prior)")  # fmt: skip
     p.add_argument("--export", help="copy the final checkpoint here (e.g. checkpoints/default)")
     p.add_argument("--dry-run", action="store_true", help="print the steps still to run and exit")
     return p
@@ -239,9 +248,17 @@ def main(argv: list[str] | None = None) -> int:
             CorrectionConfig().with_overrides(fit_teacher)
         except ValueError as err:
             parser.error(f"--fit-set: {err}")
+    prior = tuple(args.prior_set)
+    if prior:
+        from cosfly_policy.policies.pursuit import PursuitConfig
+
+        try:
+            PursuitConfig().with_overrides(prior)
+        except ValueError as err:
+            parser.error(f"--prior-set: {err}")
     out = Path(args.out)
     steps = ship_steps(
-        out, Path(args.data), args.workers, args.v6_view, args.round_steps, fit_teacher
+        out, Path(args.data), args.workers, args.v6_view, args.round_steps, fit_teacher, prior
     )
     if args.dry_run:
         for step in steps:
