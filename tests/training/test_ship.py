@@ -120,7 +120,7 @@ def test_a_malformed_prior_override_is_refused_before_any_step(tmp_path, capsys)
     from cosfly_policy.training.ship import main
 
     with pytest.raises(SystemExit) as stop:
-        main(["--out", str(tmp_path / "ship"), "--prior-set", "no_such_field=1"])
+        main(["--out", str(tmp_path / "ship"), "--prior-set", "no_such_field=1", "--dry-run"])
     assert stop.value.code == 2
     err = capsys.readouterr().err
     assert "--prior-set" in err and "no_such_field" in err

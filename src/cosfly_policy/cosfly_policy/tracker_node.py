@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     if _IMPORT_ERROR is not None:  # say what is missing instead of failing obscurely later
         raise _IMPORT_ERROR
     import rclpy
-    from rclpy.executors import ExternalShutdownException
+    from cosfly_sim.ros_spin import spin_until_shutdown
     from rclpy.signals import SignalHandlerOptions
 
     def interrupt(signum, frame):
@@ -116,9 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     node = None
     try:
         node = TrackerNode(sim_time_given=any("use_sim_time" in a for a in argv))
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        spin_until_shutdown(node)
     finally:
         if node is not None:
             if not node.core.ended:

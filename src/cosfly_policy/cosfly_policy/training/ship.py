@@ -233,29 +233,26 @@ def main(argv: list[str] | None = None) -> int:
     for flag, value in (("--workers", args.workers), ("--round-steps", args.round_steps)):
         if value < 1:
             parser.error(f"{flag} must be at least 1")
-    if args.v6_view:  # refused now, not after the sft step's half hour
-        from cosfly_policy.runner import parse_view
-
-        try:
-            parse_view(args.v6_view)
-        except ValueError as err:
-            parser.error(f"--v6-view: {err}")
-    fit_teacher = tuple(args.fit_set)
-    if fit_teacher:  # refused now, not after two hours
+    fit_teacher, prior = tuple(args.fit_set), tuple(args.prior_set)
+    if args.v6_view or fit_teacher or prior:  # refused now, not after the sft step's half hour
         from cosfly_sim.correction import CorrectionConfig
 
-        try:
-            CorrectionConfig().with_overrides(fit_teacher)
-        except ValueError as err:
-            parser.error(f"--fit-set: {err}")
-    prior = tuple(args.prior_set)
-    if prior:
-        from cosfly_policy.policies.pursuit import PursuitConfig
+        from cosfly_policy.runner import parse_view
+        from cosfly_policy.training.dagger import DaggerConfig
 
-        try:
-            PursuitConfig().with_overrides(prior)
-        except ValueError as err:
-            parser.error(f"--prior-set: {err}")
+        checks = (
+            ("--v6-view", args.v6_view, lambda: parse_view(args.v6_view)),
+            ("--fit-set", fit_teacher, lambda: CorrectionConfig().with_overrides(fit_teacher)),
+            # parsed as the rounds' and the fit's dagger will parse it
+            ("--prior-set", prior,
+             lambda: DaggerConfig(prior_overrides=",".join(prior)).prior_config()),
+        )  # fmt: skip
+        for flag, given, check in checks:
+            try:
+                if given:
+                    check()
+            except ValueError as err:
+                parser.error(f"{flag}: {err}")
     out = Path(args.out)
     steps = ship_steps(
         out, Path(args.data), args.workers, args.v6_view, args.round_steps, fit_teacher, prior
