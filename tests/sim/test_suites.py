@@ -116,7 +116,10 @@ def test_validation_names_episode_and_field(tmp_path):
 
 def test_cli_families(capsys):
     assert suite_main(["families"]) == 0
-    assert capsys.readouterr().out.strip() == "downtown,smalltown,suburb,alleys,downtown-mixed"
+    assert (
+        capsys.readouterr().out.strip()
+        == "downtown,smalltown,suburb,alleys,downtown-mixed,downtown-sides"
+    )
 
 
 def test_cli_generate_grades_and_writes_a_valid_suite(tmp_path):
@@ -174,3 +177,42 @@ def test_train_mixed_widens_the_seen_grid_and_stays_off_the_test_maps(seen, unse
     assert low_town == 0.0 and low_wide > 0.3
     assert building_heights(wide).max() > 30.0
     assert len(building_heights(wide)) < len(building_heights(town))
+
+
+def test_train_sides_lowers_whole_street_sides_of_the_seen_grid(seen, unseen):
+    from cosfly_sim.world.layout import generate_layout
+
+    assert validate_suite("train-sides") == []
+    sides = load_suite("train-sides")
+    assert {ep.map_family for ep in sides.episodes} == {"downtown-sides"}
+    check_grades(sides.episodes)
+    test_maps = {(ep.map_family, ep.map_seed) for ep in [*seen.episodes, *unseen.episodes]}
+    assert not {(ep.map_family, ep.map_seed) for ep in sides.episodes} & test_maps
+    layout = generate_layout("downtown-sides", 400)
+    assert generate_layout("downtown", 400).low_sides == {}
+    low_count = sum(len(low) for low in layout.low_sides.values())
+    assert 0 < low_count < 4 * len(layout.blocks)  # both kinds of side occur
+    buildings = [p for p in layout.props if p.kind == "building"]
+    near_low, near_tall = [], []
+    for index, block in layout.blocks.items():
+        low = layout.low_sides[index]
+        # How far each building's facade stands from each street side of its block: a
+        # lot on that side leaves at most sidewalk + setback (13 m); a lot behind it at
+        # least sidewalk + 9 m of lot (14 m).
+        for b in buildings:
+            x, y = b.position[:2]
+            if not (block.x0 < x < block.x1 and block.y0 < y < block.y1):
+                continue
+            hx, hy, half_height = b.parts[0].size
+            gaps = {
+                0: y - hy - block.y0,
+                1: block.x1 - x - hx,
+                2: block.y1 - y - hy,
+                3: x - hx - block.x0,
+            }
+            for edge, gap in gaps.items():
+                if gap < 13.5:
+                    (near_low if edge in low else near_tall).append(2 * half_height)
+    lo, hi = layout.params.low_height
+    assert near_low and max(near_low) <= hi + 1e-6
+    assert max(near_tall) > hi  # towers stand on the other sides

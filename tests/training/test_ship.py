@@ -127,6 +127,34 @@ def test_a_malformed_prior_override_is_refused_before_any_step(tmp_path, capsys)
     assert not (tmp_path / "ship").exists()
 
 
+def test_the_rounds_suites_reach_the_rounds_alone(tmp_path):
+    from cosfly_policy.training.dagger import build_parser
+
+    def parsed(**knobs):
+        steps = ship_steps(tmp_path / "ship", tmp_path / "data", **knobs)
+        return [vars(build_parser().parse_args(list(s.argv[1:]))) for s in steps[1:]]
+
+    v6, rounds, fit = parsed()
+    assert rounds["suite"] == "train,train-mixed"
+    wider = parsed(suite="train,train-mixed,train-sides")
+    assert wider[1]["suite"] == "train,train-mixed,train-sides"
+    assert {k: v for k, v in wider[1].items() if k != "suite"} == {
+        k: v for k, v in rounds.items() if k != "suite"
+    }
+    assert (wider[0], wider[2]) == (v6, fit)
+
+
+def test_an_unknown_rounds_suite_is_refused_before_any_step(tmp_path, capsys):
+    from cosfly_policy.training.ship import main
+
+    with pytest.raises(SystemExit) as stop:
+        main(["--out", str(tmp_path / "ship"), "--suite", "train,no-such-suite", "--dry-run"])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert "--suite" in err and "no-such-suite" in err
+    assert not (tmp_path / "ship").exists()
+
+
 def test_a_rerun_skips_finished_steps_and_resumes_the_first_unfinished(tmp_path):
     steps = ship_steps(tmp_path / "ship", tmp_path / "data", fit_teacher=("w_offset=0.01",))
     finish(steps[0])

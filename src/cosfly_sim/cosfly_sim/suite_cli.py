@@ -36,6 +36,7 @@ SEEN_MAPS = list(range(8))  # downtown maps shared by train, seen-test (the seen
 UNSEEN_MAPS = [100, 101, 102, 103]
 VAL_MAPS = [200, 201, 202, 203]  # unseen families, maps and seeds disjoint from unseen-test
 MIXED_MAPS = [300, 301, 302, 303, 304, 305, 306, 307]  # the training-only widened family
+SIDES_MAPS = [400, 401, 402, 403, 404, 405, 406, 407]  # the training-only low-side family
 RL_MAPS = list(range(11))  # the paper's 11 RL maps, all of the seen family here
 
 
@@ -76,6 +77,16 @@ RECIPES: dict[str, list[dict]] = {
             maps=MIXED_MAPS,
             natural=96,
             first_seed=70000,
+        )
+    ],
+    # Training data in which whole street sides are low-rise (families.py).
+    "train-sides": [
+        dict(
+            suite="train-sides",
+            family="downtown-sides",
+            maps=SIDES_MAPS,
+            natural=96,
+            first_seed=80000,
         )
     ],
     "rl": [

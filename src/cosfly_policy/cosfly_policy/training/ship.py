@@ -40,6 +40,7 @@ log = logging.getLogger("cosfly-train.ship")
 # The prior v3 trained against (the paper's 28 m stand-off on the camera's 25 degree axis,
 # no open streets): checkpoints/v6 holds those weights, served over the later 14 m prior.
 V3_PRIOR = "standoff_m=28,view_elevation=0.4363323129985824,open_streets=false"
+ROUNDS_SUITES = "train,train-mixed"  # the training suites the correction rounds fly
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,7 @@ def ship_steps(
     round_steps: int = 800,
     fit_teacher: tuple[str, ...] = (),
     prior: tuple[str, ...] = (),
+    suite: str = ROUNDS_SUITES,
 ) -> list[Step]:
     """The chain under run folder ``out``; each step starts from the previous one's output.
 
@@ -81,7 +83,8 @@ def ship_steps(
     ``fit_teacher`` (``CorrectionConfig`` overrides) relabels the rounds' cache before the
     fit (the ``relabel`` step); empty: the fit learns the rounds' own labels. ``prior``
     (``PursuitConfig`` overrides) is the student's prior from the correction rounds on, in
-    the rounds' flights, their labels and the export (the v6 step keeps v3's)."""
+    the rounds' flights, their labels and the export (the v6 step keeps v3's). ``suite``:
+    the suites the correction rounds fly (comma-separated)."""
     sft, v6, rounds = out / "sft-v1", out / "v6", out / "dagger-v8"
     relabelled = out / "dagger-v8-relabel"
     view = f" --view {shlex.quote(v6_view)}" if v6_view else ""
@@ -119,10 +122,11 @@ def ship_steps(
             "rounds",
             "three rounds with the correction teacher on the model view",
             _argv(
-                "dagger --init-from {v6} --teacher correction " + learned + " --suite "
-                "train,train-mixed --rounds 3 --episodes-per-round 80 --steps-per-round {steps} "
+                "dagger --init-from {v6} --teacher correction " + learned + " --suite {suite} "
+                "--rounds 3 --episodes-per-round 80 --steps-per-round {steps} "
                 "--view 160x90 --workers {workers} --out {run}",
                 v6=v6,
+                suite=suite,
                 steps=round_steps,
                 workers=workers,
                 run=rounds,
@@ -221,6 +225,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the student's pursuit prior from the correction rounds on (a "
                    "PursuitConfig override, e.g. open_streets=false; repeatable; default: "
                    "the shipped prior)")  # fmt: skip
+    p.add_argument("--suite", default=ROUNDS_SUITES, metavar="NAMES",
+                   help="the suites the correction rounds fly, comma-separated (shipped names "
+                   "or files; default: %(default)s)")  # fmt: skip
     p.add_argument("--export", help="copy the final checkpoint here (e.g. checkpoints/default)")
     p.add_argument("--dry-run", action="store_true", help="print the steps still to run and exit")
     return p
@@ -234,8 +241,10 @@ def main(argv: list[str] | None = None) -> int:
         if value < 1:
             parser.error(f"{flag} must be at least 1")
     fit_teacher, prior = tuple(args.fit_set), tuple(args.prior_set)
-    if args.v6_view or fit_teacher or prior:  # refused now, not after the sft step's half hour
+    if args.v6_view or fit_teacher or prior or args.suite != ROUNDS_SUITES:
+        # refused now, not after the sft step's half hour
         from cosfly_sim.correction import CorrectionConfig
+        from cosfly_sim.suites import load_suite
 
         from cosfly_policy.runner import parse_view
         from cosfly_policy.training.dagger import DaggerConfig
@@ -246,16 +255,24 @@ def main(argv: list[str] | None = None) -> int:
             # parsed as the rounds' and the fit's dagger will parse it
             ("--prior-set", prior,
              lambda: DaggerConfig(prior_overrides=",".join(prior)).prior_config()),
+            ("--suite", args.suite, lambda: [load_suite(name) for name in args.suite.split(",")]),
         )  # fmt: skip
         for flag, given, check in checks:
             try:
                 if given:
                     check()
-            except ValueError as err:
+            except (ValueError, FileNotFoundError) as err:
                 parser.error(f"{flag}: {err}")
     out = Path(args.out)
     steps = ship_steps(
-        out, Path(args.data), args.workers, args.v6_view, args.round_steps, fit_teacher, prior
+        out,
+        Path(args.data),
+        args.workers,
+        args.v6_view,
+        args.round_steps,
+        fit_teacher,
+        prior,
+        args.suite,
     )
     if args.dry_run:
         for step in steps:

@@ -30,6 +30,20 @@ class FamilyParams:
     alley_prob: float  # probability that a block is split by a narrow alley
     palette: tuple[tuple[float, float, float], ...]  # facade colours
     street_tree_radius: tuple[float, float] = (1.3, 2.0)  # m, canopy radius of street trees
+    # Per block side: the chance that one street side of a block is low-rise (its lots and
+    # its kerb trees drawn from the low_* ranges below instead of the family's), so that a
+    # walking line can have low houses and a row of broad kerb trees on its own side and
+    # towers across the road. 0 draws nothing extra (the other families' layouts stay as
+    # they were).
+    low_side_prob: float = 0.0
+    low_height: tuple[float, float] = (4.0, 10.0)  # m
+    low_fill: float = 0.65
+    low_setback: tuple[float, float] = (2.0, 8.0)  # m
+    low_tree_spacing: float = 8.0  # m
+    low_tree_prob: float = 0.85
+    low_tree_radius: tuple[float, float] = (1.8, 3.4)  # m
+    # m from the kerb: low-side trees stand in a verge, their canopy over the walking line
+    low_tree_inset: tuple[float, float] = (0.6, 2.2)
 
 
 DOWNTOWN_PALETTE = (
@@ -150,9 +164,22 @@ FAMILIES["downtown-mixed"] = replace(
     palette=DOWNTOWN_PALETTE + HOUSE_PALETTE,
 )
 
+# A second training-only widening: downtown's grid, where each street side of a block is,
+# by a coin flip, downtown's towers or a low-rise side (houses set back behind yards, a
+# row of broad kerb trees). downtown-mixed mixes heights lot by lot, so some tall lot
+# nearly always stands beside the walking line; here whole sides are low, which is the
+# situation in which the follower has to choose the open side of the walking line
+# (docs/model-card.md, "v19"). No test suite uses it.
+FAMILIES["downtown-sides"] = replace(
+    FAMILIES["downtown"],
+    name="downtown-sides",
+    low_side_prob=0.5,
+    palette=DOWNTOWN_PALETTE + HOUSE_PALETTE,
+)
+
 SEEN_FAMILY = "downtown"
 UNSEEN_FAMILIES = ("smalltown", "suburb", "alleys")
-TRAINING_FAMILIES = (SEEN_FAMILY, "downtown-mixed")
+TRAINING_FAMILIES = (SEEN_FAMILY, "downtown-mixed", "downtown-sides")
 
 
 def family_names() -> list[str]:

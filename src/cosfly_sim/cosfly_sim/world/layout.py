@@ -60,6 +60,9 @@ class CityLayout:
     walk_offset: float = 0.0  # walking line distance from the block edge (m)
     road_x: tuple[float, ...] = ()  # centre lines of the roads running along y
     road_y: tuple[float, ...] = ()  # centre lines of the roads running along x
+    # The low-rise street sides of each block (edge numbers: south 0, east 1, north 2,
+    # west 3), in a family with low_side_prob; empty otherwise.
+    low_sides: dict[tuple[int, int], frozenset[int]] = field(default_factory=dict)
 
     def collidable(self) -> list[Prop]:
         return [p for p in self.props if p.collide]
@@ -155,6 +158,7 @@ class _Builder:
         p, rng = self.p, self.rng
         sw = p.sidewalk_width
         for block in self.layout.blocks.values():
+            low = self._low_sides(block)
             ix0, ix1, iy0, iy1 = block.x0 + sw, block.x1 - sw, block.y0 + sw, block.y1 - sw
             regions = [(ix0, ix1, iy0, iy1)]
             if rng.random() < p.alley_prob:  # a narrow alley splits the block in two
@@ -166,9 +170,19 @@ class _Builder:
                     mid = rng.uniform(iy0 + 0.4 * (iy1 - iy0), iy0 + 0.6 * (iy1 - iy0))
                     regions = [(ix0, ix1, iy0, mid - alley / 2), (ix0, ix1, mid + alley / 2, iy1)]
             for rx0, rx1, ry0, ry1 in regions:
-                self._lots(rx0, rx1, ry0, ry1)
+                self._lots(rx0, rx1, ry0, ry1, low)
 
-    def _lots(self, x0, x1, y0, y1):
+    def _low_sides(self, block: Block) -> frozenset[int]:
+        """The block's low-rise street sides (edge numbers of ``_edge_frame``); none, and no
+        draw, in a family without them."""
+        if self.p.low_side_prob <= 0:
+            return frozenset()
+        draws = self.rng.random(4)
+        low = frozenset(int(e) for e in np.flatnonzero(draws < self.p.low_side_prob))
+        self.layout.low_sides[block.index] = low
+        return low
+
+    def _lots(self, x0, x1, y0, y1, low: frozenset[int] = frozenset()):
         p, rng = self.p, self.rng
         nlx = int(rng.integers(p.lots[0], p.lots[1] + 1))
         nly = int(rng.integers(p.lots[0], p.lots[1] + 1))
@@ -176,13 +190,17 @@ class _Builder:
         cuts_y = np.sort(rng.uniform(0.25, 0.75, nly - 1)) if nly > 1 else np.array([])
         ex = np.concatenate([[x0], x0 + cuts_x * (x1 - x0), [x1]])
         ey = np.concatenate([[y0], y0 + cuts_y * (y1 - y0), [y1]])
-        lo, hi = p.building_height
         for a in range(nlx):
             for b in range(nly):
                 lx0, lx1, ly0, ly1 = ex[a], ex[a + 1], ey[b], ey[b + 1]
-                if rng.random() < p.building_fill:
+                # A lot on a low-rise side (south 0, east 1, north 2, west 3) is low.
+                sides = {0: b == 0, 1: a == nlx - 1, 2: b == nly - 1, 3: a == 0}
+                is_low = any(sides[e] for e in low)
+                fill = p.low_fill if is_low else p.building_fill
+                lo, hi = p.low_height if is_low else p.building_height
+                if rng.random() < fill:
                     # Setback on the street-facing sides, a small gap to the neighbours.
-                    sb = rng.uniform(*p.setback, size=4)
+                    sb = rng.uniform(*(p.low_setback if is_low else p.setback), size=4)
                     gap = rng.uniform(0.3, 1.5)
                     bx0 = lx0 + (sb[0] if a == 0 else gap)
                     bx1 = lx1 - (sb[1] if a == nlx - 1 else gap)
@@ -210,12 +228,20 @@ class _Builder:
                         ty = rng.uniform(ly0 + 3, ly1 - 3)
                         self.tree(tx, ty, big=True)
 
-    def tree(self, x: float, y: float, big: bool = False, yaw_along: float = 0.0):
+    def tree(
+        self,
+        x: float,
+        y: float,
+        big: bool = False,
+        yaw_along: float = 0.0,
+        radius_range: tuple[float, float] | None = None,
+    ):
         rng = self.rng
         trunk_h = rng.uniform(2.6, 3.6) * (1.3 if big else 1.0)
         # Street trees stay narrow enough that the walking line is mostly outside the
         # canopy; yard trees may be big.
-        radius = rng.uniform(2.2, 3.2) if big else rng.uniform(*self.p.street_tree_radius)
+        street = radius_range or self.p.street_tree_radius
+        radius = rng.uniform(2.2, 3.2) if big else rng.uniform(*street)
         green = _rgba(GREENS[int(rng.integers(len(GREENS)))], 0.04, rng)
         parts = [
             Part("cylinder", (0.18, trunk_h), (0, 0, trunk_h / 2), (0.36, 0.26, 0.18, 1.0)),
@@ -233,14 +259,18 @@ class _Builder:
         for block in self.layout.blocks.values():
             shelters = int(rng.poisson(p.shelters_per_block))
             shelter_edges = set(rng.choice(4, size=min(shelters, 4), replace=False).tolist())
+            low = self.layout.low_sides.get(block.index, frozenset())
             for edge in range(4):
                 start, direction, outward, length = _edge_frame(block, edge)
-                self._edge(start, direction, outward, length, edge in shelter_edges)
+                self._edge(start, direction, outward, length, edge in shelter_edges, edge in low)
 
-    def _edge(self, start, direction, outward, length, shelter: bool):
+    def _edge(self, start, direction, outward, length, shelter: bool, low: bool = False):
         p, rng = self.p, self.rng
-        yaw = math.atan2(direction[1], direction[0])
+        spacing = p.low_tree_spacing if low else p.street_tree_spacing
+        tree_prob = p.low_tree_prob if low else p.tree_prob
+        radius = p.low_tree_radius if low else p.street_tree_radius
         kerb = 0.8  # props stand this far inside the kerb
+        yaw = math.atan2(direction[1], direction[0])
         taken: list[tuple[float, float]] = []  # (along, half-length) intervals on the edge
 
         def free(s: float, half: float) -> bool:
@@ -261,15 +291,17 @@ class _Builder:
                     self._pole(at(s, kerb - 0.3), yaw)
                     taken.append((s, 0.3))
                 s += p.pole_spacing
-        if p.street_tree_spacing > 0:
-            s = rng.uniform(4, 4 + p.street_tree_spacing / 2)
+        if spacing > 0:
+            s = rng.uniform(4, 4 + spacing / 2)
             while s < length - 4:
-                if rng.random() < p.tree_prob and free(s, 1.0):
-                    x, y = at(s, kerb - 0.2)
+                if rng.random() < tree_prob and free(s, 1.0):
+                    inset = rng.uniform(*p.low_tree_inset) if low else kerb - 0.2
+                    x, y = at(s, inset)
                     # The lobe leans along the kerb, not over the walking line.
-                    self.tree(x, y, yaw_along=yaw + (math.pi if rng.random() < 0.5 else 0.0))
+                    lean = yaw + (math.pi if rng.random() < 0.5 else 0.0)
+                    self.tree(x, y, yaw_along=lean, radius_range=radius)
                     taken.append((s, 1.0))
-                s += p.street_tree_spacing * rng.uniform(0.8, 1.2)
+                s += spacing * rng.uniform(0.8, 1.2)
         # Parked vehicles stand in the road, beside the kerb, away from the corners.
         n = int(rng.poisson(p.parked_per_edge))
         spots: list[float] = []
