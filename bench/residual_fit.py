@@ -63,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="a label moves sideways when its first step does by more than this")  # fmt: skip
     p.add_argument("--flow-source", choices=("mean", "noise"), default=None,
                    help="integrate the flow from x0 = 0 or from noise (default: the checkpoint's)")  # fmt: skip
+    p.add_argument("--flow-steps", type=int, default=0,
+                   help="Euler steps of the flow expert (default 0: the checkpoint's own)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     args = p.parse_args(argv)
@@ -77,13 +79,18 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     rows = np.random.default_rng(args.seed).permutation(len(cache))[: args.samples]
     flow_source = args.flow_source or model.metadata.get("flow_source", "noise")
+    # as the policy serves it: the checkpoint's own step count unless told
+    steps = args.flow_steps or model.metadata.get(
+        "flow_steps", model.config.action_expert.flow_steps
+    )
     gen = torch.Generator().manual_seed(args.seed)
     preds, labels = [], []
     with torch.no_grad():
         for start in range(0, len(rows), args.batch):
             inputs, targets = cache.batch([int(r) for r in rows[start : start + args.batch]])
             x0 = model.flow_start(len(targets.chunk), flow_source)
-            preds.append(model.sample(inputs, x0=x0, generator=gen).chunk[:, 0].numpy())
+            out = model.sample(inputs, steps=steps, x0=x0, generator=gen)
+            preds.append(out.chunk[:, 0].numpy())
             labels.append(targets.chunk[:, 0].numpy())
     # The cache holds labels in the unscaled model units; a checkpoint trained with
     # --label-scale predicts them multiplied, and its normaliser's scales are divided to
@@ -93,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     labels = np.concatenate(labels) * label_scale
     report = fit_report(np.concatenate(preds), labels, scales, args.side_m)
     report.update(checkpoint=args.checkpoint, cache=args.cache, samples=int(len(rows)),
-                  flow_source=flow_source)  # fmt: skip
+                  flow_source=flow_source, flow_steps=int(steps))  # fmt: skip
     if args.json:
         print(json.dumps(report, indent=2))
     else:

@@ -139,3 +139,8 @@ def test_pursuit_overrides_reach_a_learned_policys_prior():
         make("servo", None, flow_steps=4)
     with pytest.raises(SystemExit, match="flow_steps: expected at least 1"):
         make("cosfly-vla", None, flow_steps=0)
+    # The shipped checkpoint serves the flow's mean; --flow-source noise samples instead.
+    assert shipped.flow_source == "mean"
+    assert make("cosfly-vla", None, flow_source="noise").flow_source == "noise"
+    with pytest.raises(SystemExit, match="no flow expert"):
+        make("pursuit", None, flow_source="noise")

@@ -451,9 +451,10 @@ def test_a_cache_relabelled_offline_gets_the_teachers_answers_without_flying(sho
     parallel = SampleCache(tmp_path / "far-2").shards[0][0]
     for key in ("raw_expert", "chunk"):
         np.testing.assert_array_equal(parallel[key], arrays[key])
-    assert json.loads((tmp_path / "low" / "dagger_config.json").read_text())[
-        "teacher_overrides"
-    ] == ["max_altitude=1.0"]
+    assert (
+        json.loads((tmp_path / "low" / "dagger_config.json").read_text())["teacher_overrides"]
+        == "max_altitude=1.0"
+    )
 
     # A relabelled run is relabelled from its own settings: asked again with them, nothing moves.
     assert relabel(tmp_path / "far", tmp_path / "far-again", [])["changed"] == 0
@@ -465,3 +466,64 @@ def test_a_cache_relabelled_offline_gets_the_teachers_answers_without_flying(sho
     run(replace(cfg, teacher="expert"), expert_run)
     with pytest.raises(ValueError, match="not the correction teacher"):
         relabel(expert_run, tmp_path / "bad2", [])
+
+
+def test_a_round_flown_with_teacher_settings_labels_what_that_teacher_answers(
+    short_suite, tmp_path
+):
+    """--teacher-overrides: the rounds' correction teacher has those settings. With no
+    mixing (beta0 0) the states are the student's either way, so its labels are what a
+    relabel with the same settings gives the default teacher's run; a relabel of it reads
+    its settings back; a bad field or another teacher is refused before any flight."""
+    from cosfly_policy.training.dagger import DaggerConfig, SampleCache, run
+    from cosfly_policy.training.relabel import relabel
+
+    suite_path, _ = short_suite
+    cfg = DaggerConfig(suite=str(suite_path), rounds=1, episodes_per_round=1, steps_per_round=1,
+                       batch_size=2, workers=1, teacher="correction", view="160x90",
+                       beta0=0.0)  # fmt: skip
+    run(cfg, tmp_path / "default")
+    relabel(tmp_path / "default", tmp_path / "default-far", ["w_offset=-1.0"])
+    run(replace(cfg, teacher_overrides="w_offset=-1.0"), tmp_path / "far")
+    default = SampleCache(tmp_path / "default").shards[0][0]["raw_expert"]
+    relabelled = SampleCache(tmp_path / "default-far").shards[0][0]["raw_expert"]
+    flown = SampleCache(tmp_path / "far").shards[0][0]["raw_expert"]
+    assert not np.allclose(flown, default)
+    np.testing.assert_allclose(flown, relabelled, atol=1e-5)
+    assert relabel(tmp_path / "far", tmp_path / "far-again", [])["changed"] == 0
+    with pytest.raises(ValueError, match="CorrectionConfig field"):
+        run(replace(cfg, teacher_overrides="lateral_m=1;no_such_field=1"), tmp_path / "bad")
+    with pytest.raises(ValueError, match="the correction teacher's"):
+        run(replace(cfg, teacher="expert", teacher_overrides="w_offset=-1.0"), tmp_path / "bad2")
+    assert not (tmp_path / "bad").exists() and not (tmp_path / "bad2").exists()
+
+
+def test_a_mean_anchored_batch_trains_its_share_at_the_served_point(tmp_path):
+    """mean_anchor: that share of a batch gets x0 = 0 and t = 0, where the flow loss is the
+    squared error of the one-step answer from zero (what the shipped checkpoint serves);
+    the rest keeps unit noise and uniform time; 0 leaves the draws to the model."""
+    from cosfly_policy.models.cosfly_vla.action_expert import euler_sample
+    from cosfly_policy.models.cosfly_vla.losses import flow_matching_loss
+    from cosfly_policy.training.dagger import DaggerConfig, anchored_flow, retrain, run
+
+    chunk = torch.randn(256, 10, 4, generator=torch.Generator().manual_seed(1))
+    flow = anchored_flow(DaggerConfig(mean_anchor=0.25), chunk, torch.Generator().manual_seed(0))
+    at_mean = flow["t"] == 0
+    assert 40 < int(at_mean.sum()) < 90
+    assert not flow["x0"][at_mean].any() and flow["x0"][~at_mean].std() > 0.9
+    assert anchored_flow(DaggerConfig(), chunk, torch.Generator()) == {}
+
+    weight = torch.randn(4, 4, generator=torch.Generator().manual_seed(2))
+
+    def velocity(x, t):
+        return x @ weight + t.view(-1, 1, 1) + 0.5
+
+    zeros = torch.zeros_like(chunk)
+    loss = flow_matching_loss(velocity, chunk, x0=zeros, t=torch.zeros(len(chunk)))
+    served = euler_sample(velocity, zeros, steps=1)
+    torch.testing.assert_close(loss, (served - chunk).pow(2).flatten(1).mean(1))
+
+    with pytest.raises(ValueError, match="mean_anchor"):
+        run(DaggerConfig(mean_anchor=1.5), tmp_path / "bad")
+    with pytest.raises(ValueError, match="mean_anchor"):
+        retrain(DaggerConfig(head="tokens", mean_anchor=0.5), tmp_path, tmp_path / "bad2")

@@ -38,6 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--flow-steps", type=int, default=None,
                    help="cosfly-vla: Euler steps of the flow expert (default: the "
                    "checkpoint's)")  # fmt: skip
+    p.add_argument("--flow-source", default=None, choices=("mean", "noise"),
+                   help="cosfly-vla: integrate the flow from x0 = 0 (mean) or from sampled "
+                   "noise, seeded per episode (default: the checkpoint's)")  # fmt: skip
     p.add_argument("--history", default="truth", choices=("truth", "predicted"))
     p.add_argument("--no-render", action="store_true",
                    help="skip the camera (only for policies that never read pixels)")  # fmt: skip
@@ -108,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     teach = {} if args.teacher is None else {"teacher": args.teacher, "expert_prob": 1.0,
                                               "rng": np.random.default_rng(0)}  # fmt: skip
     shadow_teacher = args.teacher or "expert"  # who flies a --shadow run
-    policy = make(args.policy, args.checkpoint, args.pursuit, args.residual_scale, args.flow_steps)
+    policy = make(args.policy, args.checkpoint, args.pursuit, args.residual_scale, args.flow_steps,
+                  args.flow_source)  # fmt: skip
     runs, shadow = [], []
     t0 = time.monotonic()
     try:
@@ -183,7 +187,14 @@ def first_waypoint_errors(run) -> list[tuple[float, float, float]]:
     return out
 
 
-def make(name: str, checkpoint: str | None, pursuit=(), residual_scale=None, flow_steps=None):
+def make(
+    name: str,
+    checkpoint: str | None,
+    pursuit=(),
+    residual_scale=None,
+    flow_steps=None,
+    flow_source=None,
+):
     """The policy to fly; ``pursuit`` overrides fields of the pursuit policy's config, or
     of a learned policy's action prior (over its checkpoint's ``prior_config``)."""
     from cosfly_policy.policies import DEFAULT_CHECKPOINT_DIRS, make_policy
@@ -196,6 +207,10 @@ def make(name: str, checkpoint: str | None, pursuit=(), residual_scale=None, flo
         if name != "cosfly-vla":
             raise SystemExit(f"--flow-steps: policy {name} has no flow expert")
         kw["flow_steps"] = flow_steps
+    if flow_source is not None:
+        if name != "cosfly-vla":
+            raise SystemExit(f"--flow-source: policy {name} has no flow expert")
+        kw["flow_source"] = flow_source
     try:
         if name == "pursuit" and pursuit:
             return make_policy(name, pursuit_config=PursuitConfig().with_overrides(pursuit))

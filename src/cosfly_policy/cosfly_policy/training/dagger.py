@@ -91,6 +91,12 @@ class DaggerConfig:
     # teacher "scene" and "open_streets=false" the flow expert learns the open-street
     # placement from the frames instead of the hand-written cues.
     prior_overrides: str = ""
+    # The correction teacher's own settings in the rounds (CorrectionConfig fields as
+    # FIELD=VALUE items separated by ';', since tuple values hold commas): who flies the
+    # mixed-in steps and labels every decision. A relabel after the rounds (relabel.py)
+    # labels the states a default teacher's rounds visited; this flies the teacher it
+    # labels with, so the student also visits the states that teacher's moves lead to.
+    teacher_overrides: str = ""
     # The residual is small against the flow's unit noise (label std 0.1-0.4 in the 5 m /
     # 5 m / 2 m action scales), and the box loss dominates the shared, clipped gradient: an
     # overfit test on 70 decisions fit dz with R^2 0.16 as trained, 0.99 with labels x4 and
@@ -99,6 +105,13 @@ class DaggerConfig:
     # decodes what it learnt); action_loss_only trains without the box and visibility terms.
     label_scale: float = 1.0
     action_loss_only: bool = False
+    # The policy is served at one Euler step from x0 = 0, i.e. the velocity at (x = 0, t = 0),
+    # which the flow loss at uniform t and unit noise trains only in passing: a fit on 1,680
+    # wide-teacher decisions answered the lateral label (std 1.8 m) with std 0.06 m (R^2
+    # 0.01; docs/model-card.md v20). mean_anchor is the share of each batch trained at that
+    # point instead (x0 = 0, t = 0: the same flow loss, there a regression of the label on
+    # the observation); 0 keeps the paper's objective.
+    mean_anchor: float = 0.0
     # "tokens": the OpenVLA-style baseline's head (256-bin action tokens, policies/
     # openvla_style.py) on this init's backbone, connectors and box / visibility heads, so
     # that a retrain on the same decisions compares the heads alone (retrain only).
@@ -134,6 +147,12 @@ class DaggerConfig:
             item for item in self.prior_overrides.split(",") if item.strip()
         )
 
+    def teacher_config(self):
+        """The rounds' CorrectionConfig (ValueError naming a malformed override)."""
+        from cosfly_sim.correction import CorrectionConfig
+
+        return CorrectionConfig().with_overrides(override_items(self.teacher_overrides))
+
     def model_config(self, base: CosFlyVLAConfig) -> CosFlyVLAConfig:
         cfg = CosFlyVLAConfig.from_dict(base.to_dict())
         cfg.processing.egocentric = self.egocentric
@@ -141,6 +160,13 @@ class DaggerConfig:
         cfg.processing.prior = self.prior
         cfg.heads.box_frame = self.box_frame
         return cfg
+
+
+def override_items(overrides: str | list[str]) -> list[str]:
+    """FIELD=VALUE items from a ';'-separated string (a DaggerConfig field) or a list."""
+    if isinstance(overrides, str):
+        overrides = overrides.split(";")
+    return [item.strip() for item in overrides if item.strip()]
 
 
 # --- the sample cache --------------------------------------------------------------------
@@ -352,13 +378,16 @@ def round_metadata(stage: str, cfg: DaggerConfig, stats: dict) -> dict:
     """A trained checkpoint's metadata: how it is served (the flow mean) and the prior
     geometry and teacher it was flown and labelled with."""
     return {"stage": stage, "flow_source": "mean", "prior_config": asdict(cfg.prior_config()),
-            "teacher": cfg.teacher, "label_scale": cfg.label_scale, "head": cfg.head,
-            "action_loss_only": cfg.action_loss_only, **stats}  # fmt: skip
+            "teacher": cfg.teacher, "teacher_overrides": cfg.teacher_overrides,
+            "label_scale": cfg.label_scale, "head": cfg.head,
+            "action_loss_only": cfg.action_loss_only, "mean_anchor": cfg.mean_anchor,
+            **stats}  # fmt: skip
 
 
 def collect_episode(args: tuple) -> tuple[str, int, int]:
     """Worker: fly one episode, write its shard. -> (episode_id, samples, holds)."""
-    ckpt, spec_dict, beta, seed, shard, teacher, prior_config, history, view, scale, steps = args
+    (ckpt, spec_dict, beta, seed, shard, teacher, prior_config, history, view, scale, steps,
+     correction) = args  # fmt: skip
     torch.set_num_threads(1)
     from cosfly_sim.episode import EpisodeSpec
 
@@ -372,7 +401,8 @@ def collect_episode(args: tuple) -> tuple[str, int, int]:
     policy = CosFlyVLAPolicy(checkpoint=ckpt, flow_source="mean", seed=seed, residual_scale=scale,
                              flow_steps=steps or None, prior_config=prior_config)  # fmt: skip
     runner = ClosedLoopRunner(render=True, history=history, view=parse_view(view),
-                              crop_size=policy.config.processing.crop_size)  # fmt: skip
+                              crop_size=policy.config.processing.crop_size,
+                              correction=correction)  # fmt: skip
     try:
         run = runner.fly(policy, spec, label=True, expert_prob=beta, teacher=teacher,
                          rng=np.random.default_rng(seed), keep=True)  # fmt: skip
@@ -435,7 +465,7 @@ def _train_steps(
         rows = torch.randint(len(cache), (cfg.batch_size,), generator=gen).tolist()
         inputs, targets = cache.batch(rows)
         targets.chunk = targets.chunk * cfg.label_scale
-        out = model(inputs, targets, generator=gen)
+        out = model(inputs, targets, generator=gen, **anchored_flow(cfg, targets.chunk, gen))
         if not torch.isfinite(out.total):
             log.warning("round %d step %d: non-finite loss, batch skipped", r, step)
             continue
@@ -461,6 +491,23 @@ def _train_steps(
         "train_s": round(spent + own_s, 1),
         "samples_per_s": round(trained * cfg.batch_size / own_s, 2) if own_s > 0 else 0.0,
     }
+
+
+def check_mean_anchor(cfg: DaggerConfig) -> None:
+    if not 0.0 <= cfg.mean_anchor <= 1.0:
+        raise ValueError(f"mean_anchor: a share of the batch in [0, 1], got {cfg.mean_anchor}")
+
+
+def anchored_flow(cfg: DaggerConfig, chunk: torch.Tensor, gen: torch.Generator) -> dict:
+    """The flow noise x0 and time t of one batch, ``cfg.mean_anchor`` of its rows at the
+    served point (x0 = 0, t = 0); {} without anchoring (the model draws them itself)."""
+    if cfg.mean_anchor <= 0.0:
+        return {}
+    x0 = torch.randn(chunk.shape, generator=gen)
+    t = torch.rand((chunk.shape[0],), generator=gen)
+    at_mean = torch.rand((chunk.shape[0],), generator=gen) < cfg.mean_anchor
+    x0[at_mean], t[at_mean] = 0.0, 0.0
+    return {"x0": x0, "t": t}
 
 
 def _progress_key(cfg: DaggerConfig, r: int, samples: int) -> str:
@@ -552,6 +599,10 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
         raise ValueError(
             f"fly_flow_steps: expected 0 (the model's) or more, got {cfg.fly_flow_steps}"
         )
+    check_mean_anchor(cfg)
+    if cfg.teacher_overrides and cfg.teacher != "correction":
+        raise ValueError(f"teacher_overrides: the correction teacher's, not {cfg.teacher}'s")
+    correction = cfg.teacher_config()  # ValueError naming a bad field, before any flight
     out.mkdir(parents=True, exist_ok=True)
     stored = out / "dagger_config.json"
     # Fields added since a run started take their defaults, which keep the old behaviour;
@@ -589,7 +640,8 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
             if not shard.exists():
                 jobs.append((str(ckpt), spec.to_dict(), beta, cfg.seed * 7919 + r * 101 + e,
                              str(shard), cfg.teacher, prior_config, cfg.history,
-                             cfg.view, cfg.fly_residual_scale, cfg.fly_flow_steps))  # fmt: skip
+                             cfg.view, cfg.fly_residual_scale, cfg.fly_flow_steps,
+                             correction))  # fmt: skip
         t0 = time.monotonic()
         log.info("round %d: %d episodes to fly (beta %.2f) with %s", r, len(jobs), beta, ckpt)
         with mp.get_context("spawn").Pool(cfg.workers) as pool:
@@ -643,6 +695,9 @@ def retrain(cfg: DaggerConfig, cache_dir: Path | list[Path], out: Path) -> Path:
         raise ValueError(f"head: expected 'flow' or 'tokens', got {cfg.head!r}")
     if cfg.head == "tokens" and cfg.label_scale != 1.0:
         raise ValueError("head tokens: the bins cover the unscaled range; use label_scale 1")
+    if cfg.head == "tokens" and cfg.mean_anchor:
+        raise ValueError("head tokens: mean_anchor anchors a flow; use 0")
+    check_mean_anchor(cfg)
     caches = cache_dir if isinstance(cache_dir, list) else [cache_dir]
     if cfg.head == "tokens" and is_token_checkpoint(cfg.init_from):
         model = continue_token_head(cfg)
@@ -699,8 +754,11 @@ OPTION_HELP = {
     "prior": "action prior the residual is predicted over: pursuit or none",
     "teacher": "who labels the visited steps: expert, correction or scene",
     "prior_overrides": "the student prior's PursuitConfig fields, e.g. open_streets=false",
+    "teacher_overrides": "the correction teacher's CorrectionConfig fields in the rounds, "
+    "';'-separated, e.g. 'lateral_m=-9,-6,-3,0,3,6,9;vertical_m=-2,0,2,4,6,8'",
     "label_scale": "multiply the model-space action labels (flow head)",
     "action_loss_only": "train without the box and visibility losses (true / false)",
+    "mean_anchor": "share of each batch trained at the served point, x0 = 0 and t = 0 (flow)",
     "head": "flow (CosFly-VLA) or tokens (the OpenVLA-style head; with --cache-from)",
     "box_frame": "image, or crop: the box relative to the crop around the last known box",
     "history": "history the rounds' windows carry: truth, or predicted (the policy's own boxes)",

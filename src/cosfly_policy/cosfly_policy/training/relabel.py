@@ -31,7 +31,7 @@ import numpy as np
 from cosfly_policy.models.cosfly_vla.checkpoint import read_checkpoint_config
 from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
 from cosfly_policy.models.cosfly_vla.processing import chunk_to_model
-from cosfly_policy.training.dagger import RAW_ARRAYS, base_normaliser, wire_record
+from cosfly_policy.training.dagger import RAW_ARRAYS, base_normaliser, override_items, wire_record
 
 log = logging.getLogger("cosfly.relabel")
 
@@ -164,7 +164,7 @@ def relabel(src: Path, dst: Path, overrides: list[str], limit: int = 0, workers:
             f"{src}: labelled by {run_cfg.get('teacher')!r}, not the correction teacher"
         )
     # The run's own settings (a relabelled run records its overrides), then the new ones.
-    own_overrides = run_cfg.get("teacher_overrides", [])
+    own_overrides = override_items(run_cfg.get("teacher_overrides", ""))
     source = CorrectionConfig().with_overrides(own_overrides)
     variant = source.with_overrides(overrides)
     config_dir, config = run_config(src)
@@ -206,7 +206,8 @@ def relabel(src: Path, dst: Path, overrides: list[str], limit: int = 0, workers:
                  time.monotonic() - t0)  # fmt: skip
     (dst / "dagger_config.json").write_text(
         json.dumps(
-            run_cfg | {"teacher": "correction", "teacher_overrides": own_overrides + overrides},
+            run_cfg
+            | {"teacher": "correction", "teacher_overrides": ";".join(own_overrides + overrides)},
             indent=1,
         )
     )
