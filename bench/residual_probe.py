@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 from cosfly_policy.models.cosfly_vla.checkpoint import read_checkpoint_config
 from cosfly_policy.training.dagger import SampleCache
+from residual_fit import r2  # bench/ is on the path when this file runs as a script
 
 AXES = ("forward", "left", "up")
 
@@ -75,11 +76,6 @@ def ridge_cv(x: np.ndarray, y: np.ndarray, groups: np.ndarray, alpha: float, fol
         w = np.linalg.solve(a.T @ a + alpha * np.eye(a.shape[1]), a.T @ (y[~test] - ym))
         pred[test] = b @ w + ym
     return pred
-
-
-def r2(y: np.ndarray, p: np.ndarray) -> float:
-    var = float(np.var(y))
-    return 1.0 - float(np.mean((y - p) ** 2)) / var if var > 0 else float("nan")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -474,8 +474,10 @@ def test_a_round_flown_with_teacher_settings_labels_what_that_teacher_answers(
     """--teacher-overrides: the rounds' correction teacher has those settings. With no
     mixing (beta0 0) the states are the student's either way, so its labels are what a
     relabel with the same settings gives the default teacher's run; a relabel of it reads
-    its settings back; a bad field or another teacher is refused before any flight."""
-    from cosfly_policy.training.dagger import DaggerConfig, SampleCache, run
+    its settings back, and a retrain records them; a bad field or another teacher is
+    refused before any flight."""
+    from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint
+    from cosfly_policy.training.dagger import DaggerConfig, SampleCache, retrain, run
     from cosfly_policy.training.relabel import relabel
 
     suite_path, _ = short_suite
@@ -491,6 +493,10 @@ def test_a_round_flown_with_teacher_settings_labels_what_that_teacher_answers(
     assert not np.allclose(flown, default)
     np.testing.assert_allclose(flown, relabelled, atol=1e-5)
     assert relabel(tmp_path / "far", tmp_path / "far-again", [])["changed"] == 0
+    # A retrain on that cache records who labelled it, whatever its own flags say.
+    refit = retrain(replace(cfg, teacher="expert"), [tmp_path / "far"], tmp_path / "refit")
+    labelled = load_checkpoint(refit).metadata
+    assert (labelled["teacher"], labelled["teacher_overrides"]) == ("correction", "w_offset=-1.0")
     with pytest.raises(ValueError, match="CorrectionConfig field"):
         run(replace(cfg, teacher_overrides="lateral_m=1;no_such_field=1"), tmp_path / "bad")
     with pytest.raises(ValueError, match="the correction teacher's"):

@@ -715,7 +715,11 @@ def retrain(cfg: DaggerConfig, cache_dir: Path | list[Path], out: Path) -> Path:
     progress = out / "train-progress.pt"
     stats = train_round(model, cache, budget, 0, progress)
     _, save = checkpoint_io(cfg.head)
-    labelled = replace(cfg, teacher=cache_teachers(caches) or cfg.teacher)
+    labelled = replace(
+        cfg,
+        teacher=cache_teachers(caches) or cfg.teacher,
+        teacher_overrides=cache_teachers(caches, "teacher_overrides", " | "),
+    )
     save(model, ckpt, round_metadata("dagger-retrain", labelled, stats))
     progress.unlink(missing_ok=True)
     (out / "retrain.json").write_text(json.dumps({"cache": [str(c) for c in caches],
@@ -723,17 +727,19 @@ def retrain(cfg: DaggerConfig, cache_dir: Path | list[Path], out: Path) -> Path:
     return ckpt
 
 
-def cache_teachers(caches: list[Path]) -> str:
-    """Who labelled these runs' decisions (their dagger_config.json; comma-joined where
-    they differ), "" where no run says: a retrain's labels are theirs, not --teacher's."""
-    teachers = []
+def cache_teachers(caches: list[Path], key: str = "teacher", sep: str = ",") -> str:
+    """Who labelled these runs' decisions (``key`` of their dagger_config.json: the teacher,
+    or its ``teacher_overrides``; joined by ``sep`` where they differ), "" where no run
+    says: a retrain's labels are theirs, not the retrain's flags'."""
+    values = []
     for run in caches:
         path = Path(run) / "dagger_config.json"
         if path.exists():
-            teacher = json.loads(path.read_text()).get("teacher", "")
-            if teacher and teacher not in teachers:
-                teachers.append(teacher)
-    return ",".join(teachers)
+            value = json.loads(path.read_text()).get(key, "")
+            value = ";".join(override_items(value)) if key == "teacher_overrides" else value
+            if value and value not in values:
+                values.append(value)
+    return sep.join(values)
 
 
 OPTION_HELP = {
