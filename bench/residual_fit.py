@@ -29,32 +29,7 @@ import numpy as np
 import torch
 from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint
 from cosfly_policy.training.dagger import SampleCache
-
-AXES = ("forward", "left", "up", "yaw")
-
-
-def r2(y: np.ndarray, p: np.ndarray) -> float:
-    """Coefficient of determination of predictions p for labels y (nan for constant y)."""
-    var = float(np.var(y))
-    return 1.0 - float(np.mean((y - p) ** 2)) / var if var > 0 else float("nan")
-
-
-def fit_report(pred: np.ndarray, label: np.ndarray, scales: np.ndarray, side_m: float) -> dict:
-    """pred, label: (N, 4) first-step residuals in model units; scales (4,) to metres."""
-    report = {}
-    for k, axis in enumerate(AXES):
-        y, p = label[:, k], pred[:, k]
-        report[axis] = {
-            "label_std": float(np.std(y) * scales[k]),
-            "pred_std": float(np.std(p) * scales[k]),
-            "r2": r2(y, p),
-        }
-    lateral_m = label[:, 1] * scales[1]
-    sideways = np.abs(lateral_m) > side_m
-    same = np.sign(pred[sideways, 1]) == np.sign(label[sideways, 1])
-    report["sideways_labels"] = int(sideways.sum())
-    report["same_side"] = float(same.mean()) if sideways.any() else float("nan")
-    return report
+from cosfly_policy.training.expert_fit import AXES, fit_report
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 from cosfly_policy.models.cosfly_vla.checkpoint import read_checkpoint_config
 from cosfly_policy.training.dagger import SampleCache
-from residual_fit import r2  # bench/ is on the path when this file runs as a script
+from cosfly_policy.training.expert_fit import r2
 
 AXES = ("forward", "left", "up")
 

@@ -398,10 +398,20 @@ def test_keep_residual_starts_from_the_inits_residual_of_the_same_layout():
     assert torch.equal(kept.action_expert.out.weight, shipped)
     zeroed = init_model(shipped_path, DaggerConfig(label_scale=4.0))
     assert not zeroed.action_expert.out.weight.any()
-    with pytest.raises(ValueError, match="another processing config"):
+    with pytest.raises(ValueError, match="another processing or action expert config"):
         init_model(
             shipped_path, DaggerConfig(keep_residual=True, label_scale=4.0, egocentric=False)
         )
+    # the direct path: added on request (at zero), kept by default, and a kept residual
+    # cannot change it
+    direct = init_model(shipped_path, DaggerConfig(label_scale=4.0, direct_pool=10))
+    assert direct.action_expert.direct is not None
+    assert not direct.action_expert.direct[2].weight.any()
+    assert torch.equal(direct.action_expert.pool_proj.weight,
+                       load_checkpoint(shipped_path).action_expert.pool_proj.weight)  # fmt: skip
+    assert init_model(shipped_path, DaggerConfig(label_scale=4.0)).action_expert.direct is None
+    with pytest.raises(ValueError, match="action expert config"):
+        init_model(shipped_path, DaggerConfig(keep_residual=True, label_scale=4.0, direct_pool=10))
     with pytest.raises(ValueError, match="label_scale 4.0, this run has 1.0"):
         init_model(shipped_path, DaggerConfig(keep_residual=True))
 

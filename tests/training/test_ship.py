@@ -144,6 +144,29 @@ def test_the_rounds_suites_reach_the_rounds_alone(tmp_path):
     assert (wider[0], wider[2]) == (v6, fit)
 
 
+def test_the_round_teacher_and_the_expert_fit_reach_the_steps_they_name(tmp_path):
+    from cosfly_policy.training.dagger import DaggerConfig, build_parser
+    from cosfly_policy.training.expert_fit import build_parser as expert_parser
+
+    wide = ("lateral_m=-9,-6,-3,0,3,6,9", "vertical_m=-2,0,2,4,6,8")
+    base = ship_steps(tmp_path / "ship", tmp_path / "data")
+    steps = ship_steps(tmp_path / "ship", tmp_path / "data", round_teacher=wide,
+                       fit_kind="expert", direct_pool=10, expert_steps=1500)  # fmt: skip
+    assert [s.argv for s in steps[:2]] == [s.argv for s in base[:2]]
+    rounds = vars(build_parser().parse_args(list(steps[2].argv[1:])))
+    teacher = DaggerConfig(teacher="correction", teacher_overrides=rounds["teacher_overrides"])
+    assert teacher.teacher_config().lateral_m == (-9, -6, -3, 0, 3, 6, 9)
+    assert teacher.teacher_config().vertical_m == (-2, 0, 2, 4, 6, 8)
+    fit = steps[-1]
+    assert fit.argv[0] == "expert-fit" and fit.output == base[-1].output
+    args = expert_parser().parse_args(list(fit.argv[1:]))
+    assert Path(args.init) == steps[2].output and Path(args.cache) == Path(rounds["out"])
+    assert (args.direct_pool, args.steps, args.serve_residual_scale) == (10, 1500, 0.5)
+    assert args.flow_steps == 1 and fit.marker == fit.output / "expert_fit.json"
+    with pytest.raises(ValueError, match="fit kind"):
+        ship_steps(tmp_path / "ship", tmp_path / "data", fit_kind="partial")
+
+
 def test_an_unknown_rounds_suite_is_refused_before_any_step(tmp_path, capsys):
     from cosfly_policy.training.ship import main
 

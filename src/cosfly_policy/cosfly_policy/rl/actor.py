@@ -75,6 +75,11 @@ class VLAActor:
     Freezes every parameter except the action expert's."""
 
     def __init__(self, policy: CosFlyVLAPolicy, flow_steps: int | None = None) -> None:
+        if policy.model.config.action_expert.direct_pool > 0:
+            # the rollout buffer stores the z_act span as the condition; the direct
+            # features would have to travel with it
+            raise ValueError("RL over an action expert with direct features (direct_pool > 0) "
+                             "is not supported yet")  # fmt: skip
         self.policy = policy
         self.model = policy.model
         self.flow_steps = flow_steps or policy.flow_steps

@@ -204,6 +204,10 @@ def main(argv: list[str] | None = None) -> int:
         from cosfly_policy.training.relabel import main as relabel_main
 
         return relabel_main(argv[1:])
+    if argv[:1] == ["expert-fit"]:  # the action expert on a frozen backbone (expert_fit.py)
+        from cosfly_policy.training.expert_fit import main as expert_fit_main
+
+        return expert_fit_main(argv[1:])
     if argv[:1] == ["ship"]:  # the chain behind the shipped default (training/ship.py)
         from cosfly_policy.training.ship import main as ship_main
 

@@ -112,6 +112,11 @@ class DaggerConfig:
     # point instead (x0 = 0, t = 0: the same flow loss, there a regression of the label on
     # the observation); 0 keeps the paper's objective.
     mean_anchor: float = 0.0
+    # The action expert's direct path (ActionExpertConfig.direct_pool): 0 reads the z_act
+    # span alone; N > 0 also the newest frame pooled over N x N px blocks and the state
+    # rows, which a linear probe reads the open side from better than the span (v21); -1
+    # keeps the init's. An init without it carries over with that path at zero.
+    direct_pool: int = -1
     # "tokens": the OpenVLA-style baseline's head (256-bin action tokens, policies/
     # openvla_style.py) on this init's backbone, connectors and box / visibility heads, so
     # that a retrain on the same decisions compares the heads alone (retrain only).
@@ -159,6 +164,8 @@ class DaggerConfig:
         cfg.processing.target_features = self.target_features
         cfg.processing.prior = self.prior
         cfg.heads.box_frame = self.box_frame
+        if self.direct_pool >= 0:
+            cfg.action_expert.direct_pool = self.direct_pool
         return cfg
 
 
@@ -327,12 +334,14 @@ def init_model(source: str, cfg: DaggerConfig) -> CosFlyVLA:
     (``keep_residual``: from the init's own residual)."""
     old = load_checkpoint(source or v1_checkpoint())
     new_cfg = cfg.model_config(old.config)
-    same_layout = old.config.processing == new_cfg.processing
+    same_layout = (old.config.processing == new_cfg.processing
+                   and old.config.action_expert == new_cfg.action_expert)  # fmt: skip
     if cfg.keep_residual:
         name, trained_scale = source or V1_CHECKPOINT, old.metadata.get("label_scale", 1.0)
         if not same_layout:
-            raise ValueError(f"keep_residual: {name} has another processing config than "
-                             "this run's, so its residual means something else")  # fmt: skip
+            raise ValueError(f"keep_residual: {name} has another processing or action "
+                             "expert config than this run's, so its residual means something "
+                             "else")  # fmt: skip
         if trained_scale != cfg.label_scale:
             raise ValueError(f"keep_residual: {name} was trained with label_scale "
                              f"{trained_scale}, this run has {cfg.label_scale}")  # fmt: skip
@@ -765,6 +774,8 @@ OPTION_HELP = {
     "label_scale": "multiply the model-space action labels (flow head)",
     "action_loss_only": "train without the box and visibility losses (true / false)",
     "mean_anchor": "share of each batch trained at the served point, x0 = 0 and t = 0 (flow)",
+    "direct_pool": "the action expert's direct path: -1 the init's, 0 off, or the px block it "
+    "pools the newest frame over (it also reads the state rows)",
     "head": "flow (CosFly-VLA) or tokens (the OpenVLA-style head; with --cache-from)",
     "box_frame": "image, or crop: the box relative to the crop around the last known box",
     "history": "history the rounds' windows carry: truth, or predicted (the policy's own boxes)",

@@ -17,6 +17,12 @@ before the fit (``cosfly-train relabel``: the rounds' decisions labelled again o
 that teacher) and the fit learns those labels instead (model card v16 tried the switch
 teacher, ``expert_switch_steps=2``; it does not ship).
 
+``--round-teacher-set FIELD=VALUE`` gives the correction rounds' own teacher those settings
+(``dagger --teacher-overrides``: it flies the mixed-in steps and labels every decision).
+``--fit-kind expert`` replaces the fit by ``cosfly-train expert-fit``: the action expert
+alone on the last round's frozen backbone, ``--expert-steps`` steps, with the direct path
+of ``--direct-pool`` (model card v21), served at half the residual and one flow step.
+
 ``--export`` copies the result (the ``fit`` step's export) to a checkpoint folder, e.g. the
 package's ``checkpoints/default``. Per-step wall times go to ``ship.json`` in the run folder.
 """
@@ -41,6 +47,7 @@ log = logging.getLogger("cosfly-train.ship")
 # no open streets): checkpoints/v6 holds those weights, served over the later 14 m prior.
 V3_PRIOR = "standoff_m=28,view_elevation=0.4363323129985824,open_streets=false"
 ROUNDS_SUITES = "train,train-mixed"  # the training suites the correction rounds fly
+FIT_KINDS = ("full", "expert")  # the last step: 3,000 full DAgger steps, or expert-fit
 
 
 @dataclass(frozen=True)
@@ -74,6 +81,10 @@ def ship_steps(
     fit_teacher: tuple[str, ...] = (),
     prior: tuple[str, ...] = (),
     suite: str = ROUNDS_SUITES,
+    round_teacher: tuple[str, ...] = (),
+    fit_kind: str = "full",
+    direct_pool: int = 0,
+    expert_steps: int = 3000,
 ) -> list[Step]:
     """The chain under run folder ``out``; each step starts from the previous one's output.
 
@@ -84,7 +95,12 @@ def ship_steps(
     fit (the ``relabel`` step); empty: the fit learns the rounds' own labels. ``prior``
     (``PursuitConfig`` overrides) is the student's prior from the correction rounds on, in
     the rounds' flights, their labels and the export (the v6 step keeps v3's). ``suite``:
-    the suites the correction rounds fly (comma-separated)."""
+    the suites the correction rounds fly (comma-separated). ``round_teacher``
+    (``CorrectionConfig`` overrides) is the rounds' own teacher. ``fit_kind`` "expert" fits
+    the action expert alone (``expert-fit``, ``expert_steps`` steps, direct path
+    ``direct_pool``) instead of the 3,000 full steps."""
+    if fit_kind not in FIT_KINDS:
+        raise ValueError(f"fit kind: one of {FIT_KINDS}, got {fit_kind!r}")
     sft, v6, rounds = out / "sft-v1", out / "v6", out / "dagger-v8"
     relabelled = out / "dagger-v8-relabel"
     view = f" --view {shlex.quote(v6_view)}" if v6_view else ""
@@ -92,6 +108,9 @@ def ship_steps(
     learned = "--label-scale 4 --action-loss-only true"
     if prior:
         learned += " --prior-overrides " + shlex.quote(",".join(prior))
+    teacher = (
+        " --teacher-overrides " + shlex.quote(";".join(round_teacher)) if round_teacher else ""
+    )
     steps = [
         Step(
             "sft",
@@ -122,7 +141,10 @@ def ship_steps(
             "rounds",
             "three rounds with the correction teacher on the model view",
             _argv(
-                "dagger --init-from {v6} --teacher correction " + learned + " --suite {suite} "
+                "dagger --init-from {v6} --teacher correction "
+                + learned
+                + teacher
+                + " --suite {suite} "
                 "--rounds 3 --episodes-per-round 80 --steps-per-round {steps} "
                 "--view 160x90 --workers {workers} --out {run}",
                 v6=v6,
@@ -152,6 +174,29 @@ def ship_steps(
                 checkpoint=False,
             )
         )
+    cache = relabelled if fit_teacher else rounds
+    if fit_kind == "expert":
+        steps.append(
+            Step(
+                "fit",
+                f"the action expert alone on the frozen backbone, {expert_steps} steps, "
+                f"direct path {direct_pool}, served at half the residual, one flow step",
+                _argv(
+                    "expert-fit --init {init} --cache {cache} --direct-pool {pool} "
+                    "--steps {steps} --encoded {encoded} --out {default} "
+                    "--serve-residual-scale 0.5",
+                    init=last_round / "checkpoint",
+                    cache=cache,
+                    pool=direct_pool,
+                    steps=expert_steps,
+                    encoded=out / "expert-fit-encoded.pt",
+                    default=out / "default",
+                ),
+                out / "default",
+                out / "default" / "expert_fit.json",
+            )
+        )
+        return steps
     steps.append(
         Step(
             "fit",
@@ -161,7 +206,7 @@ def ship_steps(
                 "--steps-per-round 3000 " + learned + " --export {default} "
                 "--serve-residual-scale 0.5 --serve-flow-steps 1",
                 init=last_round / "checkpoint",
-                cache=relabelled if fit_teacher else rounds,
+                cache=cache,
                 run=out / "dagger-v8-fit",
                 default=out / "default",
             ),
@@ -228,6 +273,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--suite", default=ROUNDS_SUITES, metavar="NAMES",
                    help="the suites the correction rounds fly, comma-separated (shipped names "
                    "or files; default: %(default)s)")  # fmt: skip
+    p.add_argument("--round-teacher-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="the correction rounds' own teacher setting (a CorrectionConfig "
+                   "override, e.g. 'lateral_m=-9,-6,-3,0,3,6,9'; repeatable; default: none)")  # fmt: skip
+    p.add_argument("--fit-kind", choices=FIT_KINDS, default="full",
+                   help="the last step: full (3,000 DAgger steps on the whole model) or "
+                   "expert (cosfly-train expert-fit on the frozen backbone; default: %(default)s)")  # fmt: skip
+    p.add_argument("--direct-pool", type=int, default=0,
+                   help="with --fit-kind expert: the action expert's direct path (0 off, or "
+                   "the px block it pools the newest frame over; default: %(default)s)")  # fmt: skip
+    p.add_argument("--expert-steps", type=int, default=3000,
+                   help="with --fit-kind expert: its training steps (default: %(default)s)")  # fmt: skip
     p.add_argument("--export", help="copy the final checkpoint here (e.g. checkpoints/default)")
     p.add_argument("--dry-run", action="store_true", help="print the steps still to run and exit")
     return p
@@ -237,11 +293,15 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     parser = build_parser()
     args = parser.parse_args(argv)
-    for flag, value in (("--workers", args.workers), ("--round-steps", args.round_steps)):
+    for flag, value in (("--workers", args.workers), ("--round-steps", args.round_steps),
+                        ("--expert-steps", args.expert_steps)):  # fmt: skip
         if value < 1:
             parser.error(f"{flag} must be at least 1")
+    if args.direct_pool < 0:
+        parser.error("--direct-pool must be 0 (off) or a px block size")
     fit_teacher, prior = tuple(args.fit_set), tuple(args.prior_set)
-    if args.v6_view or fit_teacher or prior or args.suite != ROUNDS_SUITES:
+    round_teacher = tuple(args.round_teacher_set)
+    if args.v6_view or fit_teacher or prior or round_teacher or args.suite != ROUNDS_SUITES:
         # refused now, not after the sft step's half hour
         from cosfly_sim.correction import CorrectionConfig
         from cosfly_sim.suites import load_suite
@@ -252,6 +312,8 @@ def main(argv: list[str] | None = None) -> int:
         checks = (
             ("--v6-view", args.v6_view, lambda: parse_view(args.v6_view)),
             ("--fit-set", fit_teacher, lambda: CorrectionConfig().with_overrides(fit_teacher)),
+            ("--round-teacher-set", round_teacher,
+             lambda: CorrectionConfig().with_overrides(round_teacher)),
             # parsed as the rounds' and the fit's dagger will parse it
             ("--prior-set", prior,
              lambda: DaggerConfig(prior_overrides=",".join(prior)).prior_config()),
@@ -273,6 +335,10 @@ def main(argv: list[str] | None = None) -> int:
         fit_teacher,
         prior,
         args.suite,
+        round_teacher,
+        args.fit_kind,
+        args.direct_pool,
+        args.expert_steps,
     )
     if args.dry_run:
         for step in steps:

@@ -5,6 +5,11 @@ block is adaLN-Zero modulated (DiT) by c = emb(t) + W mean(z_act), self-attends 
 H_a action tokens, cross-attends to the whole connector span z_act and runs an MLP.
 Training regresses x1 - x0 at x_t = (1 - t) x0 + t x1 (losses.flow_matching_loss);
 inference integrates dx/dt = v from x0 ~ N(0, I) at t = 0 to t = 1 with explicit Euler.
+
+With ``direct_pool`` > 0 the global condition c also gets an MLP of the decision's direct
+features (``direct_features``: the newest frame pooled to a coarse grey grid and the state
+rows), a path around the backbone; its last layer starts at zero, so a checkpoint carried
+over to it answers as before.
 """
 
 from __future__ import annotations
@@ -36,6 +41,23 @@ def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -
     freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=t.device) / half)
     args = 1000.0 * t[:, None].float() * freqs[None]
     return torch.cat([torch.cos(args), torch.sin(args)], -1)
+
+
+def direct_features(frames: torch.Tensor, state: torch.Tensor, pool: int) -> torch.Tensor:
+    """frames (B, K, 3, h, w) in [0, 1], state (B, K, S) -> (B, (h // pool) (w // pool) + K S):
+    the newest frame in grey, mean-pooled over pool x pool blocks and centred, then the
+    state rows flattened."""
+    grey = frames[:, -1].mean(1, keepdim=True)  # (B, 1, h, w)
+    pooled = F.avg_pool2d(grey, pool).flatten(1)  # floor: the remainder rows are dropped
+    return torch.cat([2.0 * pooled - 1.0, state.flatten(1)], 1)
+
+
+def direct_size(frame_size: tuple[int, int], frames: int, state_size: int, pool: int) -> int:
+    """The width of ``direct_features``; 0 without the path (pool 0)."""
+    if pool <= 0:
+        return 0
+    h, w = frame_size
+    return (h // pool) * (w // pool) + frames * state_size
 
 
 def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -92,7 +114,7 @@ class DiTBlock(_Heads):
 
 
 class ActionExpert(nn.Module):
-    def __init__(self, cond_size: int, cfg: ActionExpertConfig) -> None:
+    def __init__(self, cond_size: int, cfg: ActionExpertConfig, direct_size: int = 0) -> None:
         super().__init__()
         d = cfg.hidden_size
         self.cfg = cfg
@@ -108,14 +130,25 @@ class ActionExpert(nn.Module):
         self.final_norm = nn.LayerNorm(d, elementwise_affine=False, eps=1e-6)
         self.final_ada = nn.Sequential(nn.SiLU(), nn.Linear(d, 2 * d))
         self.out = nn.Linear(d, cfg.action_dim)
-        for layer in (self.final_ada[1], self.out):
+        zero_init = [self.final_ada[1], self.out]
+        self.direct = None
+        if cfg.direct_pool > 0:
+            if direct_size <= 0:
+                raise ValueError("direct_pool > 0 needs the size of the direct features")
+            self.direct = nn.Sequential(nn.Linear(direct_size, d), nn.SiLU(), nn.Linear(d, d))
+            zero_init.append(self.direct[2])
+        for layer in zero_init:
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
 
-    def condition(self, z_act: torch.Tensor):
-        """(B, M_a, D) span -> (pooled (B, d), per-block cross-attention kv). Computed once
-        per decision: it does not depend on x_t or t."""
+    def condition(self, z_act: torch.Tensor, direct: torch.Tensor | None = None):
+        """(B, M_a, D) span [, (B, F) direct features] -> (pooled (B, d), per-block
+        cross-attention kv). Computed once per decision: it does not depend on x_t or t."""
         pooled = self.pool_proj(z_act.mean(1))
+        if self.direct is not None:
+            if direct is None:
+                raise ValueError("this action expert reads direct features (direct_pool > 0)")
+            pooled = pooled + self.direct(direct)
         memory = self.memory_proj(z_act)
         return pooled, [block.memory_kv(memory) for block in self.blocks]
 
@@ -129,8 +162,10 @@ class ActionExpert(nn.Module):
         shift, scale = self.final_ada(cond).chunk(2, -1)
         return self.out(_modulate(self.final_norm(x), shift, scale))
 
-    def forward(self, x_t: torch.Tensor, t: torch.Tensor, z_act: torch.Tensor) -> torch.Tensor:
-        return self.velocity(x_t, t, self.condition(z_act))
+    def forward(
+        self, x_t: torch.Tensor, t: torch.Tensor, z_act: torch.Tensor, direct=None
+    ) -> torch.Tensor:
+        return self.velocity(x_t, t, self.condition(z_act, direct))
 
     @torch.no_grad()
     def sample(
@@ -139,13 +174,14 @@ class ActionExpert(nn.Module):
         steps: int | None = None,
         x0: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        direct: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """(B, M_a, D) -> (B, H_a, 4) normalised chunk by ``steps`` (default 8) Euler steps."""
         b = z_act.shape[0]
         if x0 is None:
             shape = (b, self.cfg.horizon, self.cfg.action_dim)
             x0 = torch.randn(shape, generator=generator, device=z_act.device, dtype=z_act.dtype)
-        condition = self.condition(z_act)
+        condition = self.condition(z_act, direct)
         return euler_sample(
             lambda x, t: self.velocity(x, t, condition), x0, steps or self.cfg.flow_steps
         )

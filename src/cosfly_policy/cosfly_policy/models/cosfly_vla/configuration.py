@@ -104,6 +104,11 @@ class ActionExpertConfig:
     horizon: int = ACTION_HORIZON
     action_dim: int = 4
     flow_steps: int = 8
+    # 0: the expert is conditioned on the z_act span alone. N > 0: its global condition
+    # also reads the newest frame in grey, mean-pooled over N x N px blocks, and the state
+    # rows, through a zero-initialised MLP (v21: a linear probe reads the open side off
+    # these inputs better than off the span; action_expert.direct_features).
+    direct_pool: int = 0
 
 
 @dataclass

@@ -13,7 +13,11 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from cosfly_policy.models.cosfly_vla.action_expert import ActionExpert
+from cosfly_policy.models.cosfly_vla.action_expert import (
+    ActionExpert,
+    direct_features,
+    direct_size,
+)
 from cosfly_policy.models.cosfly_vla.backbone import (
     BackboneInputs,
     BackboneOutput,
@@ -32,7 +36,12 @@ from cosfly_policy.models.cosfly_vla.losses import (
     visibility_loss,
 )
 from cosfly_policy.models.cosfly_vla.pick import gather_positions
-from cosfly_policy.models.cosfly_vla.processing import ActionNormaliser, ModelInputs, Targets
+from cosfly_policy.models.cosfly_vla.processing import (
+    ActionNormaliser,
+    ModelInputs,
+    Targets,
+    num_state_features,
+)
 
 
 @dataclass
@@ -66,7 +75,9 @@ class CosFlyVLA(nn.Module):
         self.connectors = nn.ModuleDict(
             {k: Connector(d, config.connector) for k in META_QUERY_KINDS}
         )
-        self.action_expert = ActionExpert(dc, config.action_expert)
+        proc, pool = config.processing, config.action_expert.direct_pool
+        size = direct_size(proc.frame_size, proc.frames, num_state_features(proc), pool)
+        self.action_expert = ActionExpert(dc, config.action_expert, size)
         self.box_head = BoxHead(dc, config.heads.hidden_size, config.heads.box_frame)
         self.vis_head = VisibilityHead(dc, config.heads.hidden_size)
         self.normaliser = ActionNormaliser(config.scales.as_tuple())
@@ -102,6 +113,11 @@ class CosFlyVLA(nn.Module):
         }
         return z, out
 
+    def direct_inputs(self, binputs: BackboneInputs) -> torch.Tensor | None:
+        """(B, F) what the action expert reads around the backbone, None without it."""
+        pool = self.config.action_expert.direct_pool
+        return direct_features(binputs.frames, binputs.state, pool) if pool > 0 else None
+
     def answer_heads(
         self, z: dict[str, torch.Tensor], binputs: BackboneInputs
     ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -123,7 +139,7 @@ class CosFlyVLA(nn.Module):
         binputs = self.backbone_inputs(inputs, targets.think)
         z, out = self.encode(binputs)
         dev = self.device
-        condition = self.action_expert.condition(z["act"])
+        condition = self.action_expert.condition(z["act"], self.direct_inputs(binputs))
         act = flow_matching_loss(
             lambda x, tt: self.action_expert.velocity(x, tt, condition),
             targets.chunk.to(dev),
@@ -194,7 +210,9 @@ class CosFlyVLA(nn.Module):
             think_ids = self.backbone.generate_think(self.backbone_inputs(inputs), max_think_tokens)
         binputs = self.backbone_inputs(inputs, think_ids=think_ids)
         z, _ = self.encode(binputs)
-        chunk = self.action_expert.sample(z["act"], steps, x0=x0, generator=generator)
+        chunk = self.action_expert.sample(
+            z["act"], steps, x0=x0, generator=generator, direct=self.direct_inputs(binputs)
+        )
         box, visibility = self.answer_heads(z, binputs)
         return ModelOutput(
             box=box,

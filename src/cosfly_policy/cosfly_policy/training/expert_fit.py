@@ -1,0 +1,327 @@
+"""``cosfly-train expert-fit``: the action expert trained alone on a frozen backbone.
+
+A full DAgger fit spends most of each step in the backbone, and 1,600 such steps did not
+learn the residual's sideways move (docs/model-card.md v20). Here every cached decision
+goes through the checkpoint's frozen backbone once; the encoded spans z_act (and the
+direct features of an expert with ``direct_pool``) are kept, and only the action expert is
+trained on them, for many passes, at the served point (``mean_anchor``) as the rounds'
+fit does. Whole episodes can be held out (``held_out_every``); the report gives the served
+answer's first-step fit on both parts (``fit_report``). The output is a checkpoint with the
+trained expert and every other weight of the init.
+
+    cosfly-train expert-fit --init runs/ship/rounds/round-2/checkpoint \\
+        --cache runs/ship/rounds --direct-pool 10 --out runs/ship/expert
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import re
+import sys
+import time
+from dataclasses import asdict, dataclass
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cosfly_policy.models.cosfly_vla.action_expert import euler_sample
+from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint, save_checkpoint
+from cosfly_policy.models.cosfly_vla.losses import flow_matching_loss
+from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
+from cosfly_policy.training.dagger import SampleCache, _carry_over, scaled_normaliser
+
+log = logging.getLogger("cosfly.expert_fit")
+
+AXES = ("forward", "left", "up", "yaw")
+
+
+@dataclass
+class ExpertFitConfig:
+    init: str = ""  # checkpoint whose backbone, connectors and heads are kept (required)
+    cache: str = ""  # DAgger run folder(s), comma-separated (required)
+    direct_pool: int = -1  # the expert's direct path: -1 the init's, 0 off, N px blocks
+    steps: int = 2000
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    mean_anchor: float = 1.0  # share of each batch at the served point x0 = 0, t = 0
+    # The Euler steps from x0 = 0 the checkpoint is served (and scored) with: 1 answers
+    # the velocity at the point the anchor trains; more steps also read the field at t > 0.
+    flow_steps: int = 1
+    label_scale: float = 0.0  # 0: the init's metadata label_scale
+    held_out_every: int = 0  # hold out the episodes whose number is 0 modulo this (0: none)
+    train_fraction: float = 1.0  # train on this share of the other episodes
+    seed: int = 0
+    side_m: float = 2.0  # a label moves sideways when its first step does by more
+
+
+# --- fit report ----------------------------------------------------------------------------
+def r2(y: np.ndarray, p: np.ndarray) -> float:
+    """Coefficient of determination of predictions p for labels y (nan for constant y)."""
+    var = float(np.var(y))
+    return 1.0 - float(np.mean((y - p) ** 2)) / var if var > 0 else float("nan")
+
+
+def fit_report(pred: np.ndarray, label: np.ndarray, scales: np.ndarray, side_m: float) -> dict:
+    """pred, label: (N, 4) first-step residuals in model units; scales (4,) to metres
+    (degrees for yaw). Per axis the label's and the prediction's spread and R^2; where the
+    label moves sideways by more than ``side_m``, how often the prediction moves that way."""
+    report = {}
+    for k, axis in enumerate(AXES):
+        y, p = label[:, k], pred[:, k]
+        report[axis] = {
+            "label_std": float(np.std(y) * scales[k]),
+            "pred_std": float(np.std(p) * scales[k]),
+            "r2": r2(y, p),
+        }
+    lateral_m = label[:, 1] * scales[1]
+    sideways = np.abs(lateral_m) > side_m
+    same = np.sign(pred[sideways, 1]) == np.sign(label[sideways, 1])
+    report["sideways_labels"] = int(sideways.sum())
+    report["same_side"] = float(same.mean()) if sideways.any() else float("nan")
+    return report
+
+
+# --- data ----------------------------------------------------------------------------------
+def episode_of(shard: Path) -> tuple[str, int]:
+    """The episode a shard was flown on and its number
+    (``shard-007-train-sides-0013`` -> ("train-sides-0013", 13))."""
+    episode = re.sub(r"^shard-\d+-", "", shard.name)
+    match = re.search(r"(\d+)$", episode)
+    return episode, int(match.group(1)) if match else -1
+
+
+def shard_episodes(roots: list[Path], cache: SampleCache) -> tuple[np.ndarray, np.ndarray]:
+    """Per cached decision (in the cache's order), its episode id and number."""
+    paths = [s for r in roots for s in sorted(r.glob("round-*/shard-*"))
+             if not s.name.endswith(".tmp")]  # fmt: skip
+    ids, numbers = [], []
+    for path, (arrays, _) in zip(paths, cache.shards, strict=True):
+        episode, number = episode_of(path)
+        ids += [episode] * len(arrays["chunk"])
+        numbers += [number] * len(arrays["chunk"])
+    return np.asarray(ids), np.asarray(numbers)
+
+
+def encode_cache(model: CosFlyVLA, cache: SampleCache, batch: int = 32) -> dict[str, torch.Tensor]:
+    """Every cached decision through the frozen backbone: "z_act" (N, M_a, D), "direct"
+    (N, F) when the expert has that path, "chunk" (N, H_a, A) the labels as cached."""
+    spans, direct, chunks = [], [], []
+    model.eval()
+    t0 = time.monotonic()
+    with torch.no_grad():
+        for start in range(0, len(cache), batch):
+            inputs, targets = cache.batch(list(range(start, min(start + batch, len(cache)))))
+            binputs = model.backbone_inputs(inputs)
+            z, _ = model.encode(binputs)
+            spans.append(z["act"])
+            chunks.append(targets.chunk)
+            features = model.direct_inputs(binputs)
+            if features is not None:
+                direct.append(features)
+            done = min(start + batch, len(cache))
+            if done % (batch * 20) == 0 or done == len(cache):
+                log.info("encoded %d/%d decisions (%.0f s)", done, len(cache),
+                         time.monotonic() - t0)  # fmt: skip
+    out = {"z_act": torch.cat(spans), "chunk": torch.cat(chunks)}
+    if direct:
+        out["direct"] = torch.cat(direct)
+    return out
+
+
+# --- training ------------------------------------------------------------------------------
+def prepare_model(cfg: ExpertFitConfig) -> CosFlyVLA:
+    """The init with the requested direct path (carried over at zero if it had none) and
+    the normaliser of its label scale."""
+    model = load_checkpoint(cfg.init)
+    metadata = dict(model.metadata)
+    if cfg.direct_pool >= 0 and cfg.direct_pool != model.config.action_expert.direct_pool:
+        config = type(model.config).from_dict(model.config.to_dict())
+        config.action_expert.direct_pool = cfg.direct_pool
+        model = _carry_over(model, config)
+    model.metadata = {**metadata, "flow_source": "mean", "flow_steps": cfg.flow_steps}
+    model.normaliser = scaled_normaliser(model.config, label_scale(cfg, metadata))
+    return model.eval()
+
+
+def label_scale(cfg: ExpertFitConfig, metadata: dict) -> float:
+    return cfg.label_scale or float(metadata.get("label_scale", 1.0))
+
+
+def train_expert(
+    model: CosFlyVLA, data: dict[str, torch.Tensor], rows: torch.Tensor, cfg: ExpertFitConfig
+) -> list[float]:
+    """``cfg.steps`` AdamW steps (cosine learning rate) of the action expert alone on the
+    encoded decisions ``rows``; the labels are the cached chunks times the label scale.
+    Returns the per-step losses."""
+    expert = model.action_expert
+    scale = label_scale(cfg, model.metadata)
+    opt = torch.optim.AdamW(expert.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    direct = data.get("direct")
+    losses: list[float] = []
+    expert.train()
+    t0 = time.monotonic()
+    for step in range(cfg.steps):
+        for group in opt.param_groups:
+            group["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
+        pick = rows[torch.randint(len(rows), (cfg.batch_size,), generator=gen)]
+        x1 = data["chunk"][pick] * scale
+        x0 = torch.randn(x1.shape, generator=gen)
+        t = torch.rand((len(pick),), generator=gen)
+        at_mean = torch.rand((len(pick),), generator=gen) < cfg.mean_anchor
+        x0[at_mean], t[at_mean] = 0.0, 0.0
+        cond = expert.condition(data["z_act"][pick], None if direct is None else direct[pick])
+        loss = flow_matching_loss(partial(expert.velocity, condition=cond), x1, x0=x0, t=t)
+        loss = loss.mean()
+        if not torch.isfinite(loss):
+            log.warning("step %d: non-finite loss, batch skipped", step)
+            continue
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(expert.parameters(), 1.0)
+        opt.step()
+        losses.append(loss.item())
+        if (step + 1) % 250 == 0:
+            log.info("step %d/%d loss %.4f (%.0f s)", step + 1, cfg.steps,
+                     float(np.mean(losses[-250:])), time.monotonic() - t0)  # fmt: skip
+    expert.eval()
+    return losses
+
+
+def served_first_step(model: CosFlyVLA, data: dict[str, torch.Tensor], batch: int = 256):
+    """(N, A) the first waypoint of each encoded decision's chunk as the checkpoint serves
+    it: its own flow steps from x0 = 0."""
+    expert = model.action_expert
+    steps = int(model.metadata.get("flow_steps", expert.cfg.flow_steps))
+    direct = data.get("direct")
+    out = []
+    with torch.no_grad():
+        for k in range(0, len(data["z_act"]), batch):
+            cond = expert.condition(data["z_act"][k : k + batch],
+                                    None if direct is None else direct[k : k + batch])  # fmt: skip
+            x0 = torch.zeros((len(cond[0]), expert.cfg.horizon, expert.cfg.action_dim))
+            out.append(euler_sample(partial(expert.velocity, condition=cond), x0, steps)[:, 0])
+    return torch.cat(out).numpy()
+
+
+def split_rows(cfg: ExpertFitConfig, ids: np.ndarray, numbers: np.ndarray):
+    """(train rows, held-out mask): whole episodes held out by number, and a seeded share
+    of the others kept for training."""
+    every = cfg.held_out_every
+    held = numbers % every == 0 if every > 0 else np.zeros(len(numbers), bool)
+    others = np.unique(ids[~held])
+    if len(others) == 0:
+        raise ValueError("no episodes left to train on: --held-out-every holds out every one")
+    kept = np.random.default_rng(cfg.seed).permutation(others)
+    kept = kept[: max(1, round(cfg.train_fraction * len(others)))]
+    return torch.from_numpy(np.flatnonzero(~held & np.isin(ids, kept))), held
+
+
+def run(
+    cfg: ExpertFitConfig, out: Path, encoded: Path | None = None, served: dict | None = None
+) -> dict:
+    """Encode (or reuse ``encoded``), train, report, save the checkpoint to ``out`` (with
+    ``served`` metadata, e.g. its residual_scale) and then its report, expert_fit.json."""
+    if not cfg.init or not cfg.cache:
+        raise ValueError("expert-fit needs --init and --cache")
+    if not 0.0 <= cfg.mean_anchor <= 1.0:
+        raise ValueError(f"mean_anchor: a share of the batch in [0, 1], got {cfg.mean_anchor}")
+    if cfg.steps < 1 or cfg.flow_steps < 1:
+        raise ValueError(f"steps and flow_steps: at least 1, got {cfg.steps}, {cfg.flow_steps}")
+    model = prepare_model(cfg)
+    roots = [Path(c) for c in cfg.cache.split(",") if c]
+    cache = SampleCache(roots)
+    if len(cache) == 0:
+        raise ValueError(f"no cached decisions under {cfg.cache}")
+    ids, numbers = shard_episodes(roots, cache)
+    rows, held = split_rows(cfg, ids, numbers)
+    t0 = time.monotonic()
+    data = None
+    if encoded is not None and encoded.exists():
+        data = torch.load(encoded, weights_only=True)
+        has_direct = model.action_expert.direct is not None
+        if len(data["chunk"]) != len(cache) or ("direct" in data) != has_direct:
+            raise ValueError(f"{encoded}: encoded for another cache or direct path")
+    if data is None:
+        data = encode_cache(model, cache)
+        if encoded is not None:
+            torch.save(data, encoded)
+    encode_s = time.monotonic() - t0
+    t1 = time.monotonic()
+    losses = train_expert(model, data, rows, cfg)
+    train_s = time.monotonic() - t1
+    pred, first = served_first_step(model, data), data["chunk"][:, 0].numpy()
+    first = first * label_scale(cfg, model.metadata)
+    scales = np.asarray(model.normaliser.scales, np.float64)
+    train = rows.numpy()
+    report = {
+        **asdict(cfg),
+        "direct_pool": model.config.action_expert.direct_pool,
+        "label_scale": label_scale(cfg, model.metadata),
+        "decisions": int(len(first)), "train_decisions": int(len(train)),
+        "held_out_decisions": int(held.sum()),
+        "encode_s": round(encode_s, 1), "train_s": round(train_s, 1),
+        "final_loss": float(np.mean(losses[-200:])) if losses else float("nan"),
+        "in_sample": fit_report(pred[train], first[train], scales, cfg.side_m),
+    }  # fmt: skip
+    if held.any():
+        report["held_out"] = fit_report(pred[held], first[held], scales, cfg.side_m)
+    metadata = {**model.metadata, "stage": "expert-fit", "expert_fit": {
+        k: report[k] for k in ("init", "cache", "direct_pool", "steps", "batch_size", "lr",
+                               "mean_anchor", "flow_steps", "train_decisions", "train_s")},
+        **(served or {})}  # fmt: skip
+    save_checkpoint(model, out, metadata)
+    (out / "expert_fit.json").write_text(json.dumps(report, indent=1))
+    return report
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="cosfly-train expert-fit",
+        description="Train the action expert alone on a frozen backbone's encoding of a "
+        "DAgger cache, and save the checkpoint with it (module docstring).",
+    )
+    p.add_argument("--out", required=True, help="checkpoint folder to write")
+    p.add_argument("--encoded", default="",
+                   help="keep the encoded cache in this file and reuse it when it exists")  # fmt: skip
+    p.add_argument("--serve-residual-scale", type=float, default=None,
+                   help="the residual_scale the checkpoint is served with (metadata)")  # fmt: skip
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    for name, value in asdict(ExpertFitConfig()).items():
+        p.add_argument(f"--{name.replace('_', '-')}", type=type(value), default=value,
+                       help=f"(default: {value!r})")  # fmt: skip
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    args = vars(build_parser().parse_args(argv))
+    out, encoded = Path(args.pop("out")), args.pop("encoded")
+    serve_scale, as_json = args.pop("serve_residual_scale"), args.pop("json")
+    served = {} if serve_scale is None else {"residual_scale": serve_scale}
+    try:
+        report = run(ExpertFitConfig(**args), out, Path(encoded) if encoded else None, served)
+    except ValueError as exc:
+        print(f"cosfly-train expert-fit: error: {exc}", file=sys.stderr)
+        return 2
+    if as_json:
+        print(json.dumps(report, indent=1))
+    else:
+        for part in ("in_sample", "held_out"):
+            if part in report:
+                r = report[part]
+                fits = "  ".join(f"{a} R^2 {r[a]['r2']:+.2f}" for a in AXES[:3])
+                print(f"{part}: {fits}  same side {r['same_side']:.0%} of "
+                      f"{r['sideways_labels']} sideways labels")  # fmt: skip
+    print(f"checkpoint: {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
