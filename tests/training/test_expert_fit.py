@@ -94,5 +94,8 @@ def test_bad_requests_are_refused_with_their_reason(setup, tmp_path, capsys):
     run(ExpertFitConfig(**base, direct_pool=0), tmp_path / "c", encoded)
     with pytest.raises(ValueError, match="another cache or direct path"):
         run(ExpertFitConfig(**base, direct_pool=10), tmp_path / "d", encoded)
+    encoded.write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="not an encoded cache"):
+        run(ExpertFitConfig(**base, direct_pool=0), tmp_path / "f", encoded)
     assert main(["--out", str(tmp_path / "e"), "--cache", str(setup / "cache")]) == 2
     assert "needs --init" in capsys.readouterr().err

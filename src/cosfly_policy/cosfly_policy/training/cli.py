@@ -167,7 +167,7 @@ def make_parser() -> argparse.ArgumentParser:
         + ", ".join(BASELINE_STAGES)
         + " (from the cpt checkpoint). Show a stage's config "
         "with `cosfly-train STAGE --print-config`. Also: `cosfly-train ship` (the whole chain "
-        "behind the shipped default, resumable), `dagger`, `relabel`, `rl` (each with --help).",
+        "behind the shipped default, resumable), `dagger`, `relabel`, `expert-fit`, `rl` (each with --help).",
     )
     parser.add_argument(
         "command", choices=["data", *STAGES, "all", *BASELINE_STAGES], help="what to run"

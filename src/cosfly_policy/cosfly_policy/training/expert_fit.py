@@ -19,6 +19,7 @@ import argparse
 import json
 import logging
 import math
+import pickle
 import re
 import sys
 import time
@@ -244,9 +245,13 @@ def run(
     t0 = time.monotonic()
     data = None
     if encoded is not None and encoded.exists():
-        data = torch.load(encoded, weights_only=True)
+        try:
+            data = torch.load(encoded, weights_only=True)
+            length = len(data["chunk"])
+        except (OSError, RuntimeError, KeyError, TypeError, pickle.UnpicklingError) as exc:
+            raise ValueError(f"{encoded}: not an encoded cache ({exc}); delete it") from exc
         has_direct = model.action_expert.direct is not None
-        if len(data["chunk"]) != len(cache) or ("direct" in data) != has_direct:
+        if length != len(cache) or ("direct" in data) != has_direct:
             raise ValueError(f"{encoded}: encoded for another cache or direct path")
     if data is None:
         data = encode_cache(model, cache)
@@ -295,8 +300,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     for name, value in asdict(ExpertFitConfig()).items():
         p.add_argument(f"--{name.replace('_', '-')}", type=type(value), default=value,
-                       help=f"(default: {value!r})")  # fmt: skip
+                       help=f"{OPTION_HELP[name]} (default: {value!r})")  # fmt: skip
     return p
+
+
+OPTION_HELP = {
+    "init": "checkpoint whose backbone, connectors and heads are kept (required)",
+    "cache": "DAgger run folder(s) whose decisions it trains on, comma-separated (required)",
+    "direct_pool": "the expert's direct path: -1 the init's, 0 off, N the px block it pools "
+    "the newest frame over",
+    "steps": "training steps",
+    "batch_size": "decisions per step",
+    "lr": "peak learning rate (cosine to 0)",
+    "weight_decay": "AdamW weight decay",
+    "mean_anchor": "share of each batch trained at the served point x0 = 0, t = 0",
+    "flow_steps": "Euler steps from x0 = 0 the checkpoint is served and scored with",
+    "label_scale": "label multiplier; 0 the init's metadata label_scale",
+    "held_out_every": "hold out the episodes whose number is 0 modulo this (0: none)",
+    "train_fraction": "train on this share of the other episodes (a learning curve)",
+    "seed": "seed of the batches, the flow noise and the train_fraction draw",
+    "side_m": "a label moves sideways when its first step does by more than this (m)",
+}
 
 
 def main(argv: list[str] | None = None) -> int:
