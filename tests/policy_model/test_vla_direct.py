@@ -10,7 +10,7 @@ from cosfly_policy.models.cosfly_vla.action_expert import direct_features
 from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
 from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
 from cosfly_policy.models.cosfly_vla.processing import process_window
-from cosfly_policy.training.dagger import _carry_over
+from cosfly_policy.training.dagger import carry_over
 from vla_helpers import synthetic_window, wake_zero_inits
 
 
@@ -45,7 +45,7 @@ def test_a_model_carried_over_to_the_direct_path_answers_as_before_until_it_is_t
     wake_zero_inits(old)
     config = CosFlyVLAConfig.from_dict(old.config.to_dict())
     config.action_expert.direct_pool = 10
-    new = _carry_over(old, config).eval()
+    new = carry_over(old, config).eval()
     assert new.action_expert.direct is not None and old.action_expert.direct is None
     inputs = _inputs(old, seed=1)
     torch.testing.assert_close(_mean_chunk(new, inputs), _mean_chunk(old, inputs))

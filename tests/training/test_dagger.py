@@ -523,11 +523,11 @@ def test_a_mean_anchored_batch_trains_its_share_at_the_served_point(tmp_path):
     from cosfly_policy.training.dagger import DaggerConfig, anchored_flow, retrain, run
 
     chunk = torch.randn(256, 10, 4, generator=torch.Generator().manual_seed(1))
-    flow = anchored_flow(DaggerConfig(mean_anchor=0.25), chunk, torch.Generator().manual_seed(0))
+    flow = anchored_flow(0.25, chunk, torch.Generator().manual_seed(0))
     at_mean = flow["t"] == 0
     assert 40 < int(at_mean.sum()) < 90
     assert not flow["x0"][at_mean].any() and flow["x0"][~at_mean].std() > 0.9
-    assert anchored_flow(DaggerConfig(), chunk, torch.Generator()) == {}
+    assert anchored_flow(0.0, chunk, torch.Generator()) == {}
 
     weight = torch.randn(4, 4, generator=torch.Generator().manual_seed(2))
 

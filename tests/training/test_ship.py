@@ -165,6 +165,11 @@ def test_the_round_teacher_and_the_expert_fit_reach_the_steps_they_name(tmp_path
     assert args.flow_steps == 1 and fit.marker == fit.output / "expert_fit.json"
     with pytest.raises(ValueError, match="fit kind"):
         ship_steps(tmp_path / "ship", tmp_path / "data", fit_kind="partial")
+    from cosfly_policy.training.ship import main
+
+    with pytest.raises(SystemExit) as stop:  # a flag the full fit would silently ignore
+        main(["--out", str(tmp_path / "ship"), "--direct-pool", "10", "--dry-run"])
+    assert stop.value.code == 2
 
 
 def test_an_unknown_rounds_suite_is_refused_before_any_step(tmp_path, capsys):

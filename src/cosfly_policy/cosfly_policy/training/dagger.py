@@ -235,7 +235,7 @@ class SampleCache:
         self, root: Path | list[Path], model_config: CosFlyVLAConfig | None = None
     ) -> None:
         self.model_config = model_config
-        self.shards = []
+        self.shards, self.paths = [], []  # paths: each shard's folder, in the same order
         roots = root if isinstance(root, list) else [root]
         paths = [path for r in roots for path in sorted(Path(r).glob("round-*/shard-*"))]
         for path in paths:
@@ -257,6 +257,7 @@ class SampleCache:
             if bad:
                 raise ValueError(f"corrupt cache shard {path}: {bad} disagree with {n} prompts")
             self.shards.append((arrays, prompts))
+            self.paths.append(path)
         self.index = [(i, j) for i, (_, p) in enumerate(self.shards) for j in range(len(p))]
 
     def __len__(self) -> int:
@@ -345,7 +346,7 @@ def init_model(source: str, cfg: DaggerConfig) -> CosFlyVLA:
         if trained_scale != cfg.label_scale:
             raise ValueError(f"keep_residual: {name} was trained with label_scale "
                              f"{trained_scale}, this run has {cfg.label_scale}")  # fmt: skip
-    model = old if same_layout else _carry_over(old, new_cfg)
+    model = old if same_layout else carry_over(old, new_cfg)
     model.config.heads.box_frame = model.box_head.frame = new_cfg.heads.box_frame
     if new_cfg.processing.prior != "none" and not cfg.keep_residual:
         torch.nn.init.zeros_(model.action_expert.out.weight)
@@ -366,7 +367,7 @@ def base_normaliser(config: CosFlyVLAConfig) -> ActionNormaliser:
     return ActionNormaliser(config.scales.as_tuple())
 
 
-def _carry_over(old: CosFlyVLA, new_cfg: CosFlyVLAConfig) -> CosFlyVLA:
+def carry_over(old: CosFlyVLA, new_cfg: CosFlyVLAConfig) -> CosFlyVLA:
     """Every weight of ``old`` that fits ``new_cfg``; new state columns start at zero."""
     model = CosFlyVLA(new_cfg)
     own = model.state_dict()
@@ -474,7 +475,9 @@ def _train_steps(
         rows = torch.randint(len(cache), (cfg.batch_size,), generator=gen).tolist()
         inputs, targets = cache.batch(rows)
         targets.chunk = targets.chunk * cfg.label_scale
-        out = model(inputs, targets, generator=gen, **anchored_flow(cfg, targets.chunk, gen))
+        out = model(
+            inputs, targets, generator=gen, **anchored_flow(cfg.mean_anchor, targets.chunk, gen)
+        )
         if not torch.isfinite(out.total):
             log.warning("round %d step %d: non-finite loss, batch skipped", r, step)
             continue
@@ -502,19 +505,19 @@ def _train_steps(
     }
 
 
-def check_mean_anchor(cfg: DaggerConfig) -> None:
-    if not 0.0 <= cfg.mean_anchor <= 1.0:
-        raise ValueError(f"mean_anchor: a share of the batch in [0, 1], got {cfg.mean_anchor}")
+def check_mean_anchor(mean_anchor: float) -> None:
+    if not 0.0 <= mean_anchor <= 1.0:
+        raise ValueError(f"mean_anchor: a share of the batch in [0, 1], got {mean_anchor}")
 
 
-def anchored_flow(cfg: DaggerConfig, chunk: torch.Tensor, gen: torch.Generator) -> dict:
-    """The flow noise x0 and time t of one batch, ``cfg.mean_anchor`` of its rows at the
+def anchored_flow(mean_anchor: float, chunk: torch.Tensor, gen: torch.Generator) -> dict:
+    """The flow noise x0 and time t of one batch, a ``mean_anchor`` share of its rows at the
     served point (x0 = 0, t = 0); {} without anchoring (the model draws them itself)."""
-    if cfg.mean_anchor <= 0.0:
+    if mean_anchor <= 0.0:
         return {}
     x0 = torch.randn(chunk.shape, generator=gen)
     t = torch.rand((chunk.shape[0],), generator=gen)
-    at_mean = torch.rand((chunk.shape[0],), generator=gen) < cfg.mean_anchor
+    at_mean = torch.rand((chunk.shape[0],), generator=gen) < mean_anchor
     x0[at_mean], t[at_mean] = 0.0, 0.0
     return {"x0": x0, "t": t}
 
@@ -608,7 +611,7 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
         raise ValueError(
             f"fly_flow_steps: expected 0 (the model's) or more, got {cfg.fly_flow_steps}"
         )
-    check_mean_anchor(cfg)
+    check_mean_anchor(cfg.mean_anchor)
     if cfg.teacher_overrides and cfg.teacher != "correction":
         raise ValueError(f"teacher_overrides: the correction teacher's, not {cfg.teacher}'s")
     correction = cfg.teacher_config()  # ValueError naming a bad field, before any flight
@@ -706,7 +709,7 @@ def retrain(cfg: DaggerConfig, cache_dir: Path | list[Path], out: Path) -> Path:
         raise ValueError("head tokens: the bins cover the unscaled range; use label_scale 1")
     if cfg.head == "tokens" and cfg.mean_anchor:
         raise ValueError("head tokens: mean_anchor anchors a flow; use 0")
-    check_mean_anchor(cfg)
+    check_mean_anchor(cfg.mean_anchor)
     caches = cache_dir if isinstance(cache_dir, list) else [cache_dir]
     if cfg.head == "tokens" and is_token_checkpoint(cfg.init_from):
         model = continue_token_head(cfg)

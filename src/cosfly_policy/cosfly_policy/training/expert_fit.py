@@ -30,11 +30,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cosfly_policy.models.cosfly_vla.action_expert import euler_sample
 from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint, save_checkpoint
 from cosfly_policy.models.cosfly_vla.losses import flow_matching_loss
 from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
-from cosfly_policy.training.dagger import SampleCache, _carry_over, scaled_normaliser
+from cosfly_policy.training.dagger import (
+    SampleCache,
+    anchored_flow,
+    carry_over,
+    check_mean_anchor,
+    scaled_normaliser,
+)
 
 log = logging.getLogger("cosfly.expert_fit")
 
@@ -97,12 +102,10 @@ def episode_of(shard: Path) -> tuple[str, int]:
     return episode, int(match.group(1)) if match else -1
 
 
-def shard_episodes(roots: list[Path], cache: SampleCache) -> tuple[np.ndarray, np.ndarray]:
+def shard_episodes(cache: SampleCache) -> tuple[np.ndarray, np.ndarray]:
     """Per cached decision (in the cache's order), its episode id and number."""
-    paths = [s for r in roots for s in sorted(r.glob("round-*/shard-*"))
-             if not s.name.endswith(".tmp")]  # fmt: skip
     ids, numbers = [], []
-    for path, (arrays, _) in zip(paths, cache.shards, strict=True):
+    for path, (arrays, _) in zip(cache.paths, cache.shards, strict=True):
         episode, number = episode_of(path)
         ids += [episode] * len(arrays["chunk"])
         numbers += [number] * len(arrays["chunk"])
@@ -144,7 +147,7 @@ def prepare_model(cfg: ExpertFitConfig) -> CosFlyVLA:
     if cfg.direct_pool >= 0 and cfg.direct_pool != model.config.action_expert.direct_pool:
         config = type(model.config).from_dict(model.config.to_dict())
         config.action_expert.direct_pool = cfg.direct_pool
-        model = _carry_over(model, config)
+        model = carry_over(model, config)
     model.metadata = {**metadata, "flow_source": "mean", "flow_steps": cfg.flow_steps}
     model.normaliser = scaled_normaliser(model.config, label_scale(cfg, metadata))
     return model.eval()
@@ -173,12 +176,9 @@ def train_expert(
             group["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
         pick = rows[torch.randint(len(rows), (cfg.batch_size,), generator=gen)]
         x1 = data["chunk"][pick] * scale
-        x0 = torch.randn(x1.shape, generator=gen)
-        t = torch.rand((len(pick),), generator=gen)
-        at_mean = torch.rand((len(pick),), generator=gen) < cfg.mean_anchor
-        x0[at_mean], t[at_mean] = 0.0, 0.0
         cond = expert.condition(data["z_act"][pick], None if direct is None else direct[pick])
-        loss = flow_matching_loss(partial(expert.velocity, condition=cond), x1, x0=x0, t=t)
+        velocity = partial(expert.velocity, condition=cond)
+        loss = flow_matching_loss(velocity, x1, gen, **anchored_flow(cfg.mean_anchor, x1, gen))
         loss = loss.mean()
         if not torch.isfinite(loss):
             log.warning("step %d: non-finite loss, batch skipped", step)
@@ -202,12 +202,11 @@ def served_first_step(model: CosFlyVLA, data: dict[str, torch.Tensor], batch: in
     steps = int(model.metadata.get("flow_steps", expert.cfg.flow_steps))
     direct = data.get("direct")
     out = []
-    with torch.no_grad():
-        for k in range(0, len(data["z_act"]), batch):
-            cond = expert.condition(data["z_act"][k : k + batch],
-                                    None if direct is None else direct[k : k + batch])  # fmt: skip
-            x0 = torch.zeros((len(cond[0]), expert.cfg.horizon, expert.cfg.action_dim))
-            out.append(euler_sample(partial(expert.velocity, condition=cond), x0, steps)[:, 0])
+    for k in range(0, len(data["z_act"]), batch):  # ActionExpert.sample runs without grad
+        z_act = data["z_act"][k : k + batch]
+        x0 = model.flow_start(len(z_act), "mean")
+        features = None if direct is None else direct[k : k + batch]
+        out.append(expert.sample(z_act, steps, x0=x0, direct=features)[:, 0])
     return torch.cat(out).numpy()
 
 
@@ -231,8 +230,7 @@ def run(
     ``served`` metadata, e.g. its residual_scale) and then its report, expert_fit.json."""
     if not cfg.init or not cfg.cache:
         raise ValueError("expert-fit needs --init and --cache")
-    if not 0.0 <= cfg.mean_anchor <= 1.0:
-        raise ValueError(f"mean_anchor: a share of the batch in [0, 1], got {cfg.mean_anchor}")
+    check_mean_anchor(cfg.mean_anchor)
     if cfg.steps < 1 or cfg.flow_steps < 1:
         raise ValueError(f"steps and flow_steps: at least 1, got {cfg.steps}, {cfg.flow_steps}")
     model = prepare_model(cfg)
@@ -240,7 +238,7 @@ def run(
     cache = SampleCache(roots)
     if len(cache) == 0:
         raise ValueError(f"no cached decisions under {cfg.cache}")
-    ids, numbers = shard_episodes(roots, cache)
+    ids, numbers = shard_episodes(cache)
     rows, held = split_rows(cfg, ids, numbers)
     t0 = time.monotonic()
     data = None

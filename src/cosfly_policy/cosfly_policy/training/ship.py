@@ -299,6 +299,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"{flag} must be at least 1")
     if args.direct_pool < 0:
         parser.error("--direct-pool must be 0 (off) or a px block size")
+    if args.fit_kind != "expert" and (args.direct_pool or args.expert_steps != 3000):
+        parser.error("--direct-pool and --expert-steps belong to --fit-kind expert")
     fit_teacher, prior = tuple(args.fit_set), tuple(args.prior_set)
     round_teacher = tuple(args.round_teacher_set)
     if args.v6_view or fit_teacher or prior or round_teacher or args.suite != ROUNDS_SUITES:
