@@ -543,3 +543,18 @@ def test_a_mean_anchored_batch_trains_its_share_at_the_served_point(tmp_path):
         run(DaggerConfig(mean_anchor=1.5), tmp_path / "bad")
     with pytest.raises(ValueError, match="mean_anchor"):
         retrain(DaggerConfig(head="tokens", mean_anchor=0.5), tmp_path, tmp_path / "bad2")
+
+
+def test_a_collection_with_a_round_offset_flies_the_episodes_the_earlier_rounds_did_not():
+    from cosfly_policy.training.dagger import DaggerConfig, round_episodes
+
+    specs = list(range(10))  # stand-ins for EpisodeSpecs: only their order matters
+    cfg = DaggerConfig(episodes_per_round=4, seed=3)
+    first, second = round_episodes(specs, cfg, 0), round_episodes(specs, cfg, 1)
+    assert len(first) == len(second) == 4 and not set(first) & set(second)
+    assert first == sorted(first)  # flown in suite order
+    later = replace(cfg, round_offset=1)
+    assert round_episodes(specs, later, 0) == second  # a second run over the same suites
+    assert round_episodes(specs, later, 1) == [e for e in specs if e not in first + second]
+    with pytest.raises(ValueError, match="no episodes left"):
+        round_episodes(specs, later, 2)

@@ -11,6 +11,7 @@ import torch
 from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint, save_checkpoint
 from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
 from cosfly_policy.models.cosfly_vla.modeling import CosFlyVLA
+from cosfly_policy.policies.openvla_style import load_openvla_checkpoint
 from cosfly_policy.training.dagger import SampleCache, write_shard
 from cosfly_policy.training.expert_fit import (
     ExpertFitConfig,
@@ -82,6 +83,32 @@ def test_the_direct_path_learns_a_side_on_held_out_episodes_and_the_checkpoint_s
     served = fitted.sample(inputs, steps=1, x0=fitted.flow_start(6, "mean")).chunk[:, 0]
     reported = served_first_step(fitted, encode_cache(fitted, SampleCache(setup / "cache")))[:6]
     np.testing.assert_allclose(served.numpy(), reported, atol=1e-5)
+
+
+def test_the_token_head_fits_the_same_side_and_its_checkpoint_serves_it(setup, tmp_path):
+    """The fair baseline: the OpenVLA-style decoder in the expert's place, on the same
+    encoded decisions and direct features, written as a token-head checkpoint."""
+    cfg = ExpertFitConfig(init=str(setup / "init"), cache=str(setup / "cache"), direct_pool=10,
+                          steps=300, held_out_every=5, lr=3e-3, head="tokens")  # fmt: skip
+    report = run(cfg, tmp_path / "tokens")
+    assert report["head"] == "tokens" and report["label_scale"] == 1.0
+    assert report["held_out"]["same_side"] == 1.0
+    assert report["held_out"]["left"]["r2"] > 0.8
+
+    init = load_checkpoint(setup / "init")
+    model = load_openvla_checkpoint(tmp_path / "tokens")
+    assert model.direct_pool == 10 and model.decoder.direct is not None
+    assert (
+        model.metadata["stage"] == "expert-fit" and model.metadata["flow_steps"] == 1
+    )  # the init's
+    for name, value in init.state_dict().items():
+        if name.startswith(("backbone.", "connectors.", "box_head.", "vis_head.")):
+            torch.testing.assert_close(model.state_dict()[name], value)  # only the head trains
+    inputs, _ = SampleCache(setup / "cache").batch(list(range(6)))
+    served = model.sample(inputs).chunk[:, 0, 1].numpy() * model.normaliser.scales[1]
+    assert np.all(np.sign(served) == np.where(np.arange(6) % 2, 1, -1))  # left on odd rows
+    with pytest.raises(ValueError, match="served greedily"):
+        run(cfg, tmp_path / "t2", served={"residual_scale": 0.5})
 
 
 def test_bad_requests_are_refused_with_their_reason(setup, tmp_path, capsys):

@@ -172,6 +172,40 @@ def test_the_round_teacher_and_the_expert_fit_reach_the_steps_they_name(tmp_path
     assert stop.value.code == 2
 
 
+def test_the_collection_chain_flies_new_episodes_each_time_and_fits_on_all_of_them(tmp_path):
+    from cosfly_policy.training.dagger import build_parser
+    from cosfly_policy.training.expert_fit import build_parser as expert_parser
+    from cosfly_policy.training.ship import main
+
+    base = ship_steps(tmp_path / "ship", tmp_path / "data")
+    steps = ship_steps(tmp_path / "ship", tmp_path / "data", fit_kind="expert", direct_pool=10,
+                       collections=2, collection_episodes=96)  # fmt: skip
+    assert [s.name for s in steps] == ["sft", "v6", "collect-0", "fit-0", "collect-1", "fit-1"]
+    assert [s.argv for s in steps[:2]] == [s.argv for s in base[:2]]
+    collects = [vars(build_parser().parse_args(list(s.argv[1:]))) for s in steps[2::2]]
+    fits = [expert_parser().parse_args(list(s.argv[1:])) for s in steps[3::2]]
+    assert [c["round_offset"] for c in collects] == [0, 1]  # other episodes each time
+    assert all(c["steps_per_round"] == 0 and c["episodes_per_round"] == 96 for c in collects)
+    assert [c["beta0"] for c in collects] == [0.5, 0.25]
+    assert Path(collects[0]["init_from"]) == steps[1].output  # the v6 export's prior alone
+    assert Path(collects[1]["init_from"]) == steps[3].output  # then fit 0 as it is served
+    assert collects[1]["keep_residual"] and collects[1]["fly_flow_steps"] == 1
+    assert Path(fits[0].init) == steps[2].output and Path(fits[1].init) == steps[3].output
+    assert fits[1].cache.split(",") == [c["out"] for c in collects]  # every collection
+    assert steps[-1].output == base[-1].output and fits[1].serve_residual_scale == 0.5
+    assert fits[0].encoded != fits[1].encoded  # another cache, another encoding
+    full = ship_steps(tmp_path / "ship", tmp_path / "data", fit_kind="expert", collections=2,
+                      serve_scale=1.0)  # fmt: skip
+    flown = vars(build_parser().parse_args(list(full[4].argv[1:])))
+    assert flown["fly_residual_scale"] == 1.0  # collection 1 flies fit 0 as it is served
+    assert expert_parser().parse_args(list(full[5].argv[1:])).serve_residual_scale == 1.0
+    with pytest.raises(ValueError, match="collections"):
+        ship_steps(tmp_path / "ship", tmp_path / "data", collections=2)
+    with pytest.raises(SystemExit) as stop:  # the full fit kind has no collections
+        main(["--out", str(tmp_path / "ship"), "--collections", "2", "--dry-run"])
+    assert stop.value.code == 2
+
+
 def test_an_unknown_rounds_suite_is_refused_before_any_step(tmp_path, capsys):
     from cosfly_policy.training.ship import main
 

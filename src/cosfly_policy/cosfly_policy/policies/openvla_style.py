@@ -9,6 +9,10 @@ conditioned on the connector output of the action span as a prefix:
 
     [z_act_1 ... z_act_16] <bos> a_1 ... a_31   ->   predicts a_1 ... a_32
 
+With the config's ``action_expert.direct_pool`` > 0 the prefix gets one more token, an MLP
+of the same direct features CosFly-VLA's expert reads with that setting (the pooled newest
+frame and the state rows), so a fair baseline has the same inputs.
+
 It trains with cross-entropy under teacher forcing and decodes greedily. This keeps
 OpenVLA's defining choices (per-dimension 256-bin discretisation, autoregressive token
 prediction, CE loss) while reading the same backbone hidden states as CosFly-VLA. Unlike
@@ -35,6 +39,7 @@ from cosfly_sim.limits import BOX_GRID
 from torch import nn
 
 from cosfly_policy.interface import Prediction, Window
+from cosfly_policy.models.cosfly_vla.action_expert import direct_features, direct_size
 from cosfly_policy.models.cosfly_vla.backbone import BackboneInputs, build_backbone
 from cosfly_policy.models.cosfly_vla.checkpoint import (
     CheckpointError,
@@ -63,6 +68,7 @@ from cosfly_policy.models.cosfly_vla.processing import (
     ModelInputs,
     Targets,
     chunk_to_wire,
+    num_state_features,
     process_window,
 )
 from cosfly_policy.policies.action_tokenizer import ActionTokenizer
@@ -114,11 +120,24 @@ class OpenVLAStyleConfig:
 class ActionTokenDecoder(nn.Module):
     """Causal transformer over [prefix z_act ; <bos> ; action tokens] -> next-bin logits."""
 
-    def __init__(self, in_size: int, prefix_len: int, num_tokens: int, cfg: TokenDecoderConfig):
+    def __init__(
+        self,
+        in_size: int,
+        prefix_len: int,
+        num_tokens: int,
+        cfg: TokenDecoderConfig,
+        direct_size: int = 0,
+    ) -> None:
         super().__init__()
         d = cfg.hidden_size
         self.num_tokens, self.num_bins = num_tokens, cfg.num_bins
         self.memory_proj = nn.Linear(in_size, d)
+        # The direct features (the expert's direct path, action_expert.direct_features) as
+        # one more prefix token, so the fair baseline reads what CosFly-VLA's expert reads.
+        self.direct = None
+        if direct_size > 0:
+            self.direct = nn.Sequential(nn.Linear(direct_size, d), nn.SiLU(), nn.Linear(d, d))
+            prefix_len += 1
         self.tok_emb = nn.Embedding(cfg.num_bins + 1, d)  # the last id is <bos>
         self.pos = nn.Parameter(torch.randn(prefix_len + num_tokens, d) * 0.02)
         layer = nn.TransformerEncoderLayer(
@@ -129,28 +148,42 @@ class ActionTokenDecoder(nn.Module):
         self.norm = nn.LayerNorm(d)
         self.out = nn.Linear(d, cfg.num_bins)
 
-    def logits(self, z_act: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
-        """z_act (B, M, D), tokens (B, T) with T < num_tokens given so far ->
-        (B, T + 1, num_bins) logits of tokens 1..T+1."""
-        b, m = z_act.shape[:2]
+    def memory(self, z_act: torch.Tensor, direct: torch.Tensor | None = None) -> torch.Tensor:
+        """z_act (B, M, D) [, direct (B, F)] -> (B, M [+ 1], d) the prefix."""
+        memory = self.memory_proj(z_act)
+        if self.direct is None:
+            return memory
+        if direct is None:
+            raise ValueError("this token decoder reads direct features (direct_pool > 0)")
+        return torch.cat([memory, self.direct(direct)[:, None]], 1)
+
+    def logits(
+        self, z_act: torch.Tensor, tokens: torch.Tensor, direct: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """z_act (B, M, D), tokens (B, T) with T < num_tokens given so far [, direct (B, F)]
+        -> (B, T + 1, num_bins) logits of tokens 1..T+1."""
+        memory = self.memory(z_act, direct)
+        b, m = memory.shape[:2]
         bos = torch.full((b, 1), self.num_bins, dtype=torch.long, device=z_act.device)
-        seq = torch.cat([self.memory_proj(z_act), self.tok_emb(torch.cat([bos, tokens], 1))], 1)
+        seq = torch.cat([memory, self.tok_emb(torch.cat([bos, tokens], 1))], 1)
         seq = seq + self.pos[: seq.shape[1]]
         n = seq.shape[1]
         causal = torch.triu(torch.full((n, n), float("-inf"), device=seq.device), diagonal=1)
         h = self.blocks(seq, mask=causal)
         return self.out(self.norm(h[:, m:]))
 
-    def teacher_forced_logits(self, z_act: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+    def teacher_forced_logits(
+        self, z_act: torch.Tensor, tokens: torch.Tensor, direct: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """tokens (B, N) ground truth -> (B, N, num_bins) logits, each from its prefix."""
-        return self.logits(z_act, tokens[:, :-1])
+        return self.logits(z_act, tokens[:, :-1], direct)
 
     @torch.no_grad()
-    def greedy(self, z_act: torch.Tensor) -> torch.Tensor:
-        """(B, M, D) -> (B, num_tokens) long, one argmax token at a time."""
+    def greedy(self, z_act: torch.Tensor, direct: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, M, D) [, (B, F)] -> (B, num_tokens) long, one argmax token at a time."""
         tokens = torch.zeros((z_act.shape[0], 0), dtype=torch.long, device=z_act.device)
         for _ in range(self.num_tokens):
-            nxt = self.logits(z_act, tokens)[:, -1].argmax(-1, keepdim=True)
+            nxt = self.logits(z_act, tokens, direct)[:, -1].argmax(-1, keepdim=True)
             tokens = torch.cat([tokens, nxt], 1)
         return tokens
 
@@ -164,8 +197,11 @@ class OpenVLAStyle(nn.Module):
         d, dc = self.backbone.hidden_size, vla.connector.out_size
         self.connectors = nn.ModuleDict({k: Connector(d, vla.connector) for k in META_QUERY_KINDS})
         self.horizon, self.action_dim = vla.action_expert.horizon, vla.action_expert.action_dim
+        proc, pool = vla.processing, vla.action_expert.direct_pool
+        self.direct_pool = pool
+        features = direct_size(proc.frame_size, proc.frames, num_state_features(proc), pool)
         self.decoder = ActionTokenDecoder(
-            dc, vla.queries.num_act, self.horizon * self.action_dim, config.decoder
+            dc, vla.queries.num_act, self.horizon * self.action_dim, config.decoder, features
         )
         self.box_head = BoxHead(dc, vla.heads.hidden_size, vla.heads.box_frame)
         self.vis_head = VisibilityHead(dc, vla.heads.hidden_size)
@@ -178,6 +214,8 @@ class OpenVLAStyle(nn.Module):
         return next(self.parameters()).device
 
     def _encode(self, inputs: ModelInputs) -> dict[str, torch.Tensor]:
+        """The connector outputs per span kind, and under "direct" the decoder's direct
+        features when it reads them."""
         text = self.backbone.tokenize(inputs.prompt, None, inputs.state_text).to(self.device)
         inputs = inputs.to(self.device)
         out = self.backbone(
@@ -185,10 +223,13 @@ class OpenVLAStyle(nn.Module):
                 inputs.frames, inputs.crop, inputs.crop_box, inputs.state, inputs.state_text, text
             )  # fmt: skip
         )
-        return {
+        z = {
             kind: self.connectors[kind](gather_positions(out.hidden, out.span_positions[kind]))
             for kind in META_QUERY_KINDS
         }
+        if self.direct_pool > 0:
+            z["direct"] = direct_features(inputs.frames, inputs.state, self.direct_pool)
+        return z
 
     def forward(
         self, inputs: ModelInputs, targets: Targets, generator: torch.Generator | None = None
@@ -198,7 +239,7 @@ class OpenVLAStyle(nn.Module):
         z = self._encode(inputs)
         dev = self.device
         tokens = self.tokenizer.to_bins(targets.chunk.to(dev)).flatten(1)  # (B, 32)
-        logits = self.decoder.teacher_forced_logits(z["act"], tokens)
+        logits = self.decoder.teacher_forced_logits(z["act"], tokens, z.get("direct"))
         act = F.cross_entropy(logits.transpose(1, 2), tokens, reduction="none").mean(1)
         box = box_loss(
             self.box_head(z["box"], inputs.crop_box.to(dev)),
@@ -217,7 +258,7 @@ class OpenVLAStyle(nn.Module):
     def sample(self, inputs: ModelInputs) -> ModelOutput:
         """Greedy decode: box b/1000, visibility probability, normalised chunk at bin centres."""
         z = self._encode(inputs)
-        tokens = self.decoder.greedy(z["act"])
+        tokens = self.decoder.greedy(z["act"], z.get("direct"))
         chunk = self.tokenizer.from_bins(tokens).view(-1, self.horizon, self.action_dim)
         return ModelOutput(
             box=self.box_head(z["box"], inputs.crop_box.to(self.device)),

@@ -143,6 +143,10 @@ class DaggerConfig:
     # Start from the init's own residual instead of zero (an init of this run's layout
     # only): a round 0 that flies a trained checkpoint as served, a retrain that goes on.
     keep_residual: bool = False
+    # Round r flies block (round_offset + r) of the seeded episode order, so a second run
+    # over the same suites and seed (a collection flown by a later fit, expert_fit.py) flies
+    # episodes the first did not; its mixing rate still decays from beta0 by r.
+    round_offset: int = 0
 
     def prior_config(self):
         """The student's PursuitConfig (ValueError on a malformed override)."""
@@ -594,10 +598,24 @@ def continue_token_head(cfg: DaggerConfig):
     return model
 
 
+def round_episodes(specs: list, cfg: DaggerConfig, r: int) -> list:
+    """The episodes round ``r`` flies: block ``round_offset + r`` of the seeded permutation
+    of ``specs``, in suite order; ValueError when the suites have run out."""
+    from cosfly_policy.runner import evenly_spaced
+
+    order = np.random.default_rng(cfg.seed).permutation(len(specs))
+    block = cfg.round_offset + r
+    picks = order[block * cfg.episodes_per_round : (block + 1) * cfg.episodes_per_round]
+    if len(picks) == 0:
+        raise ValueError(f"round {r}: no episodes left in {cfg.suite} ({len(specs)} episodes, "
+                         f"{cfg.episodes_per_round} a round, offset {cfg.round_offset})")  # fmt: skip
+    return evenly_spaced([specs[i] for i in sorted(picks)], cfg.episodes_per_round)
+
+
 def run(cfg: DaggerConfig, out: Path) -> Path:
     from cosfly_sim.suites import load_suite
 
-    from cosfly_policy.runner import HISTORY_MODES, evenly_spaced, parse_view
+    from cosfly_policy.runner import HISTORY_MODES, parse_view
 
     if cfg.history not in HISTORY_MODES:
         raise ValueError(f"history must be one of {HISTORY_MODES}, got {cfg.history!r}")
@@ -630,8 +648,6 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
     prior_config = cfg.prior_config()
     stored.write_text(json.dumps(asdict(cfg), indent=1))
     specs = [spec for name in cfg.suite.split(",") for spec in load_suite(name).episodes]
-    rng = np.random.default_rng(cfg.seed)
-    order = rng.permutation(len(specs))
     ckpt = out / "round-init"
     if not (ckpt / "config.json").exists():
         save_checkpoint(init_model(cfg.init_from, cfg), ckpt,
@@ -644,8 +660,7 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
             continue
         rdir.mkdir(exist_ok=True)
         beta = cfg.beta0 * cfg.beta_decay**r
-        picks = order[r * cfg.episodes_per_round : (r + 1) * cfg.episodes_per_round]
-        chosen = evenly_spaced([specs[i] for i in sorted(picks)], cfg.episodes_per_round)
+        chosen = round_episodes(specs, cfg, r)
         jobs = []
         for e, spec in enumerate(chosen):
             shard = rdir / f"shard-{e:03d}-{spec.episode_id}"
@@ -786,6 +801,8 @@ OPTION_HELP = {
     "fly_residual_scale": "the share of the learned residual the rounds fly",
     "fly_flow_steps": "the flow expert's Euler steps the rounds fly (0: the model config's)",
     "keep_residual": "start from the init's residual instead of zero (same layout only)",
+    "round_offset": "round r flies block round_offset + r of the seeded episode order "
+    "(another collection over the same suites flies other episodes)",
 }
 
 

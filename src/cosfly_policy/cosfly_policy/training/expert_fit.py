@@ -9,6 +9,12 @@ fit does. Whole episodes can be held out (``held_out_every``); the report gives 
 answer's first-step fit on both parts (``fit_report``). The output is a checkpoint with the
 trained expert and every other weight of the init.
 
+``--head tokens`` trains the OpenVLA-style token decoder (policies/openvla_style.py) in the
+expert's place instead: the same init's backbone, connectors and heads, the same encoded
+decisions, direct features, batches and step budget, so it is the fair baseline of an
+expert-fit product (issue 12); it writes an ``openvla-style`` checkpoint, served greedily
+at full scale as every token-head baseline is.
+
     cosfly-train expert-fit --init runs/ship/rounds/round-2/checkpoint \\
         --cache runs/ship/rounds --direct-pool 10 --out runs/ship/expert
 """
@@ -23,12 +29,14 @@ import pickle
 import re
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint, save_checkpoint
 from cosfly_policy.models.cosfly_vla.losses import flow_matching_loss
@@ -39,6 +47,7 @@ from cosfly_policy.training.dagger import (
     carry_over,
     check_mean_anchor,
     scaled_normaliser,
+    token_head_over,
 )
 
 log = logging.getLogger("cosfly.expert_fit")
@@ -64,6 +73,9 @@ class ExpertFitConfig:
     train_fraction: float = 1.0  # train on this share of the other episodes
     seed: int = 0
     side_m: float = 2.0  # a label moves sideways when its first step does by more
+    # flow: CosFly-VLA's action expert; tokens: the OpenVLA-style token decoder in its place
+    # (the fair baseline; mean_anchor, flow_steps and label_scale do not apply to it).
+    head: str = "flow"
 
 
 # --- fit report ----------------------------------------------------------------------------
@@ -153,46 +165,94 @@ def prepare_model(cfg: ExpertFitConfig) -> CosFlyVLA:
     return model.eval()
 
 
+def direct_pool(model) -> int:
+    """The direct path's pool of a CosFlyVLA or OpenVLAStyle model (0: none)."""
+    config = getattr(model.config, "vla", model.config)
+    return config.action_expert.direct_pool
+
+
 def label_scale(cfg: ExpertFitConfig, metadata: dict) -> float:
     return cfg.label_scale or float(metadata.get("label_scale", 1.0))
 
 
-def train_expert(
-    model: CosFlyVLA, data: dict[str, torch.Tensor], rows: torch.Tensor, cfg: ExpertFitConfig
+def fit_head(
+    head: torch.nn.Module,
+    batch_loss: Callable[[torch.Tensor, torch.Generator], torch.Tensor],
+    rows: torch.Tensor,
+    cfg: ExpertFitConfig,
 ) -> list[float]:
-    """``cfg.steps`` AdamW steps (cosine learning rate) of the action expert alone on the
-    encoded decisions ``rows``; the labels are the cached chunks times the label scale.
-    Returns the per-step losses."""
-    expert = model.action_expert
-    scale = label_scale(cfg, model.metadata)
-    opt = torch.optim.AdamW(expert.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    """``cfg.steps`` AdamW steps (cosine learning rate) of ``head`` alone, each on a batch of
+    the encoded decisions ``rows`` drawn with the seeded generator that ``batch_loss(pick,
+    generator)`` also draws its noise from. Returns the per-step losses."""
+    opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
-    direct = data.get("direct")
     losses: list[float] = []
-    expert.train()
+    head.train()
     t0 = time.monotonic()
     for step in range(cfg.steps):
         for group in opt.param_groups:
             group["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
         pick = rows[torch.randint(len(rows), (cfg.batch_size,), generator=gen)]
-        x1 = data["chunk"][pick] * scale
-        cond = expert.condition(data["z_act"][pick], None if direct is None else direct[pick])
-        velocity = partial(expert.velocity, condition=cond)
-        loss = flow_matching_loss(velocity, x1, gen, **anchored_flow(cfg.mean_anchor, x1, gen))
-        loss = loss.mean()
+        loss = batch_loss(pick, gen)
         if not torch.isfinite(loss):
             log.warning("step %d: non-finite loss, batch skipped", step)
             continue
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(expert.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_(head.parameters(), 1.0)
         opt.step()
         losses.append(loss.item())
         if (step + 1) % 250 == 0:
             log.info("step %d/%d loss %.4f (%.0f s)", step + 1, cfg.steps,
                      float(np.mean(losses[-250:])), time.monotonic() - t0)  # fmt: skip
-    expert.eval()
+    head.eval()
     return losses
+
+
+def train_expert(
+    model: CosFlyVLA, data: dict[str, torch.Tensor], rows: torch.Tensor, cfg: ExpertFitConfig
+) -> list[float]:
+    """The action expert alone on the encoded decisions ``rows`` (``fit_head``); the labels
+    are the cached chunks times the label scale."""
+    expert = model.action_expert
+    scale = label_scale(cfg, model.metadata)
+    direct = data.get("direct")
+
+    def batch_loss(pick: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+        x1 = data["chunk"][pick] * scale
+        cond = expert.condition(data["z_act"][pick], None if direct is None else direct[pick])
+        velocity = partial(expert.velocity, condition=cond)
+        loss = flow_matching_loss(velocity, x1, gen, **anchored_flow(cfg.mean_anchor, x1, gen))
+        return loss.mean()
+
+    return fit_head(expert, batch_loss, rows, cfg)
+
+
+def train_tokens(
+    model, data: dict[str, torch.Tensor], rows: torch.Tensor, cfg: ExpertFitConfig
+) -> list[float]:
+    """An OpenVLAStyle model's token decoder alone (``fit_head``): cross-entropy on the
+    256-bin tokens of the cached (unscaled) chunks."""
+    direct = data.get("direct")
+
+    def batch_loss(pick: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+        tokens = model.tokenizer.to_bins(data["chunk"][pick]).flatten(1)
+        features = None if direct is None else direct[pick]
+        logits = model.decoder.teacher_forced_logits(data["z_act"][pick], tokens, features)
+        return F.cross_entropy(logits.transpose(1, 2), tokens)
+
+    return fit_head(model.decoder, batch_loss, rows, cfg)
+
+
+def served_tokens_first_step(model, data: dict[str, torch.Tensor], batch: int = 256):
+    """(N, A) the first waypoint of each encoded decision's greedy token chunk."""
+    direct = data.get("direct")
+    out = []
+    for k in range(0, len(data["z_act"]), batch):
+        features = None if direct is None else direct[k : k + batch]
+        tokens = model.decoder.greedy(data["z_act"][k : k + batch], features)
+        out.append(model.tokenizer.from_bins(tokens).view(len(tokens), -1, 4)[:, 0])
+    return torch.cat(out).numpy()
 
 
 def served_first_step(model: CosFlyVLA, data: dict[str, torch.Tensor], batch: int = 256):
@@ -230,6 +290,11 @@ def run(
     ``served`` metadata, e.g. its residual_scale) and then its report, expert_fit.json."""
     if not cfg.init or not cfg.cache:
         raise ValueError("expert-fit needs --init and --cache")
+    if cfg.head not in ("flow", "tokens"):
+        raise ValueError(f"head: expected 'flow' or 'tokens', got {cfg.head!r}")
+    if cfg.head == "tokens" and served:
+        raise ValueError("head tokens: the token head is served greedily at full scale; "
+                         "drop --serve-residual-scale")  # fmt: skip
     check_mean_anchor(cfg.mean_anchor)
     if cfg.steps < 1 or cfg.flow_steps < 1:
         raise ValueError(f"steps and flow_steps: at least 1, got {cfg.steps}, {cfg.flow_steps}")
@@ -257,16 +322,25 @@ def run(
             torch.save(data, encoded)
     encode_s = time.monotonic() - t0
     t1 = time.monotonic()
-    losses = train_expert(model, data, rows, cfg)
+    first = data["chunk"][:, 0].numpy()
+    if cfg.head == "tokens":
+        model, metadata = token_head_over(model), model.metadata
+        model.metadata = dict(metadata)
+        losses = train_tokens(model, data, rows, cfg)
+        pred = served_tokens_first_step(model, data)
+        scale = 1.0  # the bins cover the unscaled range
+    else:
+        losses = train_expert(model, data, rows, cfg)
+        pred = served_first_step(model, data)
+        scale = label_scale(cfg, model.metadata)
     train_s = time.monotonic() - t1
-    pred, first = served_first_step(model, data), data["chunk"][:, 0].numpy()
-    first = first * label_scale(cfg, model.metadata)
+    first = first * scale
     scales = np.asarray(model.normaliser.scales, np.float64)
     train = rows.numpy()
     report = {
         **asdict(cfg),
-        "direct_pool": model.config.action_expert.direct_pool,
-        "label_scale": label_scale(cfg, model.metadata),
+        "direct_pool": direct_pool(model),
+        "label_scale": scale,
         "decisions": int(len(first)), "train_decisions": int(len(train)),
         "held_out_decisions": int(held.sum()),
         "encode_s": round(encode_s, 1), "train_s": round(train_s, 1),
@@ -276,10 +350,17 @@ def run(
     if held.any():
         report["held_out"] = fit_report(pred[held], first[held], scales, cfg.side_m)
     metadata = {**model.metadata, "stage": "expert-fit", "expert_fit": {
-        k: report[k] for k in ("init", "cache", "direct_pool", "steps", "batch_size", "lr",
-                               "mean_anchor", "flow_steps", "train_decisions", "train_s")},
+        k: report[k] for k in ("init", "cache", "head", "direct_pool", "steps", "batch_size",
+                               "lr", "mean_anchor", "flow_steps", "train_decisions",
+                               "train_s")},
         **(served or {})}  # fmt: skip
-    save_checkpoint(model, out, metadata)
+    if cfg.head == "tokens":
+        from cosfly_policy.policies.openvla_style import save_openvla_checkpoint
+
+        metadata["label_scale"] = 1.0
+        save_openvla_checkpoint(model, out, metadata)
+    else:
+        save_checkpoint(model, out, metadata)
     (out / "expert_fit.json").write_text(json.dumps(report, indent=1))
     return report
 
@@ -318,6 +399,8 @@ OPTION_HELP = {
     "train_fraction": "train on this share of the other episodes (a learning curve)",
     "seed": "seed of the batches, the flow noise and the train_fraction draw",
     "side_m": "a label moves sideways when its first step does by more than this (m)",
+    "head": "flow (CosFly-VLA's action expert) or tokens (the OpenVLA-style token decoder "
+    "in its place, on the same inputs: the fair baseline; an openvla-style checkpoint)",
 }
 
 

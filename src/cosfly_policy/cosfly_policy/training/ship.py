@@ -23,6 +23,11 @@ teacher, ``expert_switch_steps=2``; it does not ship).
 alone on the last round's frozen backbone, ``--expert-steps`` steps, with the direct path
 of ``--direct-pool`` (model card v21), served at half the residual and one flow step.
 
+``--collections N`` (with ``--fit-kind expert``) replaces the rounds and the fit: N
+collections that only fly and cache (``dagger --steps-per-round 0``), each on new episodes
+and each followed by an expert-fit on everything collected so far, the next collection
+flown by that fit (``collection_steps``; model card v22).
+
 ``--export`` copies the result (the ``fit`` step's export) to a checkpoint folder, e.g. the
 package's ``checkpoints/default``. Per-step wall times go to ``ship.json`` in the run folder.
 """
@@ -85,6 +90,9 @@ def ship_steps(
     fit_kind: str = "full",
     direct_pool: int = 0,
     expert_steps: int = 3000,
+    collections: int = 0,
+    collection_episodes: int = 192,
+    serve_scale: float = 0.5,
 ) -> list[Step]:
     """The chain under run folder ``out``; each step starts from the previous one's output.
 
@@ -98,9 +106,15 @@ def ship_steps(
     the suites the correction rounds fly (comma-separated). ``round_teacher``
     (``CorrectionConfig`` overrides) is the rounds' own teacher. ``fit_kind`` "expert" fits
     the action expert alone (``expert-fit``, ``expert_steps`` steps, direct path
-    ``direct_pool``) instead of the 3,000 full steps."""
+    ``direct_pool``) instead of the 3,000 full steps. ``collections`` > 0 (with fit kind
+    "expert") replaces the rounds and the fit by that many collections of
+    ``collection_episodes`` each, every one followed by an expert-fit on all decisions so
+    far (``collection_steps``). ``serve_scale``: the residual scale the product is served
+    at (its metadata), and the one the later collections fly their fit at."""
     if fit_kind not in FIT_KINDS:
         raise ValueError(f"fit kind: one of {FIT_KINDS}, got {fit_kind!r}")
+    if collections and fit_kind != "expert":
+        raise ValueError("collections: the expert fit kind's chain (fit kind 'expert')")
     sft, v6, rounds = out / "sft-v1", out / "v6", out / "dagger-v8"
     relabelled = out / "dagger-v8-relabel"
     view = f" --view {shlex.quote(v6_view)}" if v6_view else ""
@@ -111,7 +125,7 @@ def ship_steps(
     teacher = (
         " --teacher-overrides " + shlex.quote(";".join(round_teacher)) if round_teacher else ""
     )
-    steps = [
+    common = [
         Step(
             "sft",
             "the paper's recipe: data, CPT, SFT x3, CoT",
@@ -137,6 +151,14 @@ def ship_steps(
             ),
             v6,
         ),
+    ]
+    if collections:
+        return common + collection_steps(
+            out, v6, learned + teacher, suite, workers, collections, collection_episodes,
+            direct_pool, expert_steps, serve_scale,
+        )  # fmt: skip
+    steps = [
+        *common,
         Step(
             "rounds",
             "three rounds with the correction teacher on the model view",
@@ -180,11 +202,12 @@ def ship_steps(
             Step(
                 "fit",
                 f"the action expert alone on the frozen backbone, {expert_steps} steps, "
-                f"direct path {direct_pool}, served at half the residual, one flow step",
+                f"direct path {direct_pool}, served at residual {serve_scale:g}, one flow step",
                 _argv(
                     "expert-fit --init {init} --cache {cache} --direct-pool {pool} "
                     "--steps {steps} --encoded {encoded} --out {default} "
-                    "--serve-residual-scale 0.5",
+                    "--serve-residual-scale {scale}",
+                    scale=serve_scale,
                     init=last_round / "checkpoint",
                     cache=cache,
                     pool=direct_pool,
@@ -200,11 +223,12 @@ def ship_steps(
     steps.append(
         Step(
             "fit",
-            "3,000 steps on the whole cache, served at half the residual, one flow step",
+            f"3,000 steps on the whole cache, served at residual {serve_scale:g}, one flow step",
             _argv(
                 "dagger --init-from {init} --cache-from {cache} --out {run} --rounds 1 "
                 "--steps-per-round 3000 " + learned + " --export {default} "
-                "--serve-residual-scale 0.5 --serve-flow-steps 1",
+                "--serve-residual-scale {scale} --serve-flow-steps 1",
+                scale=serve_scale,
                 init=last_round / "checkpoint",
                 cache=cache,
                 run=out / "dagger-v8-fit",
@@ -213,6 +237,82 @@ def ship_steps(
             out / "default",
         )
     )
+    return steps
+
+
+def collection_steps(
+    out: Path,
+    init: Path,
+    labels: str,
+    suite: str,
+    workers: int,
+    collections: int,
+    episodes: int,
+    direct_pool: int,
+    expert_steps: int,
+    serve_scale: float,
+) -> list[Step]:
+    """The expert chain after v6 (model card v22): collection k flies ``episodes`` new
+    episodes of ``suite`` (``dagger --round-offset k --steps-per-round 0``: fly and cache,
+    no training) with the teacher mixed in at 0.5 / 2^k, collection 0 over the v6 export's
+    prior alone and each later one as fit k-1 is served (its residual kept at
+    ``serve_scale``, one flow step); fit k is ``expert-fit`` on every collection so far,
+    from fit k-1 (collection 0's checkpoint, the v6 weights, for the first), the backbone
+    frozen throughout. The last fit is the product, ``out/default``."""
+    steps, caches, fly = [], [], init
+    for k in range(collections):
+        run = out / f"collect-{k}"
+        carried = (
+            f" --keep-residual true --direct-pool -1 --fly-flow-steps 1 --fly-residual-scale "
+            f"{serve_scale:g}"
+            if k
+            else ""
+        )
+        steps.append(
+            Step(
+                f"collect-{k}",
+                f"fly and cache {episodes} episodes, the teacher mixed in at {0.5 / 2**k:g}",
+                _argv(
+                    "dagger --init-from {fly} --teacher correction " + labels + " --suite "
+                    "{suite} --rounds 1 --round-offset {k} --episodes-per-round {episodes} "
+                    "--steps-per-round 0 --beta0 {beta} --view 160x90 --workers {workers} "
+                    "--out {run}" + carried,
+                    fly=fly,
+                    suite=suite,
+                    k=k,
+                    episodes=episodes,
+                    beta=0.5 / 2**k,
+                    workers=workers,
+                    run=run,
+                ),  # fmt: skip
+                run / "round-0" / "checkpoint",
+                run / "round-0" / "done.json",
+            )
+        )
+        caches.append(str(run))
+        fit = out / "default" if k == collections - 1 else out / f"expert-{k}"
+        steps.append(
+            Step(
+                f"fit-{k}",
+                f"the action expert alone on collections 0-{k}, {expert_steps} steps, direct "
+                f"path {direct_pool}, served at residual {serve_scale:g}, one flow step",
+                _argv(
+                    "expert-fit --init {init} --cache {cache} --direct-pool {pool} "
+                    "--steps {steps} --encoded {encoded} --out {fit} "
+                    "--serve-residual-scale {scale}",
+                    scale=serve_scale,
+                    init=run / "round-0" / "checkpoint" if k == 0 else fly,
+                    cache=",".join(caches),
+                    pool=direct_pool,
+                    steps=expert_steps,
+                    encoded=out / f"expert-{k}-encoded.pt",
+                    fit=fit,
+                ),  # fmt: skip
+                fit,
+                fit / "expert_fit.json",
+            )
+        )
+        fly = fit
     return steps
 
 
@@ -247,7 +347,8 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__.split("\n\n")[0]
         + " Resumable: rerun it to continue; finished steps are skipped.",
         epilog="Steps: sft (cosfly-train all), v6, rounds, fit (cosfly-train dagger); with "
-        "--fit-set also relabel (cosfly-train relabel) before the fit. "
+        "--fit-set also relabel (cosfly-train relabel) before the fit; with --collections N "
+        "sft, v6, then collect-k and fit-k (cosfly-train dagger, expert-fit) for k < N. "
         "On 2 free cores, as one command: the defaults 2 h 14 min, --v6-view 160x90 "
         "--round-steps 400 2 h 20 min (docs/training.md).",
     )
@@ -284,6 +385,17 @@ def build_parser() -> argparse.ArgumentParser:
                    "the px block it pools the newest frame over; default: %(default)s)")  # fmt: skip
     p.add_argument("--expert-steps", type=int, default=3000,
                    help="with --fit-kind expert: its training steps (default: %(default)s)")  # fmt: skip
+    p.add_argument("--collections", type=int, default=0,
+                   help="with --fit-kind expert: instead of the three correction rounds and "
+                   "the fit, this many collections (fly and cache only), each followed by an "
+                   "expert-fit on all of them so far, the next flown by that fit (default: "
+                   "%(default)s, off)")  # fmt: skip
+    p.add_argument("--collection-episodes", type=int, default=192,
+                   help="with --collections: episodes each collection flies, new ones every "
+                   "time (default: %(default)s)")  # fmt: skip
+    p.add_argument("--serve-residual-scale", type=float, default=0.5,
+                   help="the residual scale the product is served at (its metadata; the "
+                   "later collections also fly at it; default: %(default)s)")  # fmt: skip
     p.add_argument("--export", help="copy the final checkpoint here (e.g. checkpoints/default)")
     p.add_argument("--dry-run", action="store_true", help="print the steps still to run and exit")
     return p
@@ -294,9 +406,20 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     for flag, value in (("--workers", args.workers), ("--round-steps", args.round_steps),
-                        ("--expert-steps", args.expert_steps)):  # fmt: skip
+                        ("--expert-steps", args.expert_steps),
+                        ("--collection-episodes", args.collection_episodes)):  # fmt: skip
         if value < 1:
             parser.error(f"{flag} must be at least 1")
+    if not 0 <= args.serve_residual_scale <= 2:
+        parser.error("--serve-residual-scale: between 0 and 2")
+    if args.collections < 0:
+        parser.error("--collections must be 0 (off) or more")
+    if args.collections and args.fit_kind != "expert":
+        parser.error("--collections belongs to --fit-kind expert")
+    if args.collections and args.round_steps != 800:
+        parser.error("--round-steps: with --collections there are no correction rounds")
+    if not args.collections and args.collection_episodes != 192:
+        parser.error("--collection-episodes belongs to --collections")
     if args.direct_pool < 0:
         parser.error("--direct-pool must be 0 (off) or a px block size")
     if args.fit_kind != "expert" and (args.direct_pool or args.expert_steps != 3000):
@@ -341,6 +464,9 @@ def main(argv: list[str] | None = None) -> int:
         args.fit_kind,
         args.direct_pool,
         args.expert_steps,
+        args.collections,
+        args.collection_episodes,
+        args.serve_residual_scale,
     )
     if args.dry_run:
         for step in steps:
