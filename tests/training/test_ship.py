@@ -201,9 +201,13 @@ def test_the_collection_chain_flies_new_episodes_each_time_and_fits_on_all_of_th
     assert expert_parser().parse_args(list(full[5].argv[1:])).serve_residual_scale == 1.0
     with pytest.raises(ValueError, match="collections"):
         ship_steps(tmp_path / "ship", tmp_path / "data", collections=2)
-    with pytest.raises(SystemExit) as stop:  # the full fit kind has no collections
-        main(["--out", str(tmp_path / "ship"), "--collections", "2", "--dry-run"])
-    assert stop.value.code == 2
+    for flags in (
+        ["--collections", "2"],  # the full fit kind has no collections
+        ["--collections", "2", "--fit-kind", "expert", "--fit-set", "in_view=true"],
+    ):
+        with pytest.raises(SystemExit) as stop:
+            main(["--out", str(tmp_path / "ship"), *flags, "--dry-run"])
+        assert stop.value.code == 2
 
 
 def test_an_unknown_rounds_suite_is_refused_before_any_step(tmp_path, capsys):

@@ -416,6 +416,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--collections must be 0 (off) or more")
     if args.collections and args.fit_kind != "expert":
         parser.error("--collections belongs to --fit-kind expert")
+    if args.collections and args.fit_set:
+        parser.error("--fit-set: the collections are labelled by --round-teacher-set")
     if args.collections and args.round_steps != 800:
         parser.error("--round-steps: with --collections there are no correction rounds")
     if not args.collections and args.collection_episodes != 192:
