@@ -545,7 +545,7 @@ def test_a_mean_anchored_batch_trains_its_share_at_the_served_point(tmp_path):
         retrain(DaggerConfig(head="tokens", mean_anchor=0.5), tmp_path, tmp_path / "bad2")
 
 
-def test_a_collection_with_a_round_offset_flies_the_episodes_the_earlier_rounds_did_not():
+def test_a_collection_with_a_round_offset_flies_the_episodes_earlier_rounds_did_not():
     from cosfly_policy.training.dagger import DaggerConfig, round_episodes
 
     specs = list(range(10))  # stand-ins for EpisodeSpecs: only their order matters
@@ -556,5 +556,4 @@ def test_a_collection_with_a_round_offset_flies_the_episodes_the_earlier_rounds_
     later = replace(cfg, round_offset=1)
     assert round_episodes(specs, later, 0) == second  # a second run over the same suites
     assert round_episodes(specs, later, 1) == [e for e in specs if e not in first + second]
-    with pytest.raises(ValueError, match="no episodes left"):
-        round_episodes(specs, later, 2)
+    assert round_episodes(specs, later, 2) == []  # run out: the round trains on its cache

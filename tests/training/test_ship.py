@@ -204,6 +204,7 @@ def test_the_collection_chain_flies_new_episodes_each_time_and_fits_on_all_of_th
     for flags in (
         ["--collections", "2"],  # the full fit kind has no collections
         ["--collections", "2", "--fit-kind", "expert", "--fit-set", "in_view=true"],
+        ["--collections", "2", "--fit-kind", "expert", "--collection-episodes", "195"],  # > 289
     ):
         with pytest.raises(SystemExit) as stop:
             main(["--out", str(tmp_path / "ship"), *flags, "--dry-run"])

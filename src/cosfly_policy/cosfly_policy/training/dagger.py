@@ -600,15 +600,13 @@ def continue_token_head(cfg: DaggerConfig):
 
 def round_episodes(specs: list, cfg: DaggerConfig, r: int) -> list:
     """The episodes round ``r`` flies: block ``round_offset + r`` of the seeded permutation
-    of ``specs``, in suite order; ValueError when the suites have run out."""
+    of ``specs``, in suite order; none once the suites have run out (the round then trains
+    on the cache it has)."""
     from cosfly_policy.runner import evenly_spaced
 
     order = np.random.default_rng(cfg.seed).permutation(len(specs))
     block = cfg.round_offset + r
     picks = order[block * cfg.episodes_per_round : (block + 1) * cfg.episodes_per_round]
-    if len(picks) == 0:
-        raise ValueError(f"round {r}: no episodes left in {cfg.suite} ({len(specs)} episodes, "
-                         f"{cfg.episodes_per_round} a round, offset {cfg.round_offset})")  # fmt: skip
     return evenly_spaced([specs[i] for i in sorted(picks)], cfg.episodes_per_round)
 
 

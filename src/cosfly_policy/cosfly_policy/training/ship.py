@@ -452,6 +452,14 @@ def main(argv: list[str] | None = None) -> int:
                     check()
             except (ValueError, FileNotFoundError) as err:
                 parser.error(f"{flag}: {err}")
+    if args.collections:
+        from cosfly_sim.suites import load_suite
+
+        total = sum(len(load_suite(name).episodes) for name in args.suite.split(","))
+        if args.collections * args.collection_episodes > total:
+            parser.error(f"--collections {args.collections} x --collection-episodes "
+                         f"{args.collection_episodes}: more than the {total} episodes of "
+                         f"{args.suite}")  # fmt: skip
     out = Path(args.out)
     steps = ship_steps(
         out,
