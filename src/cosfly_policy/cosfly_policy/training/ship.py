@@ -284,7 +284,7 @@ def collection_steps(
                     beta=0.5 / 2**k,
                     workers=workers,
                     run=run,
-                ),  # fmt: skip
+                ),
                 run / "round-0" / "checkpoint",
                 run / "round-0" / "done.json",
             )
@@ -307,7 +307,7 @@ def collection_steps(
                     steps=expert_steps,
                     encoded=out / f"expert-{k}-encoded.pt",
                     fit=fit,
-                ),  # fmt: skip
+                ),
                 fit,
                 fit / "expert_fit.json",
             )
