@@ -32,6 +32,20 @@ from cosfly_policy.training.dagger import SampleCache
 from cosfly_policy.training.expert_fit import AXES, fit_report
 
 
+def family_of_rows(cache: SampleCache, rows: np.ndarray, suite: str) -> np.ndarray:
+    """The map family of each sampled row's episode (its shard's name ends in the id)."""
+    from cosfly_sim.suites import load_suite
+
+    family = {e.episode_id: e.map_family for e in load_suite(suite).episodes}
+    shard_family = []
+    for path in cache.paths:
+        episode = next((eid for eid in family if path.name.endswith(eid)), None)
+        if episode is None:
+            raise SystemExit(f"{path}: no episode of suite {suite}")
+        shard_family.append(family[episode])
+    return np.asarray([shard_family[cache.index[int(r)][0]] for r in rows])
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", required=True, help="checkpoint directory")
@@ -45,6 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--flow-steps", type=int, default=0,
                    help="Euler steps of the flow expert (default 0: the checkpoint's own)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--by-family", default="",
+                   help="also report each map family of this suite's episodes (the shards' "
+                   "episode ids), e.g. unseen-val")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     args = p.parse_args(argv)
 
@@ -52,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     model = load_checkpoint(args.checkpoint).eval()
     if model.config.processing.prior == "none":
         print("this checkpoint predicts whole chunks, not residuals over a prior", file=sys.stderr)
-    cache = SampleCache([Path(c) for c in args.cache.split(",")])
+    cache = SampleCache([Path(c) for c in args.cache.split(",")],
+                        scene_inputs=model.config.processing.scene_inputs)  # fmt: skip
     if len(cache) == 0:
         print(f"no cached decisions under {args.cache}", file=sys.stderr)
         return 2
@@ -76,10 +94,16 @@ def main(argv: list[str] | None = None) -> int:
     # match, so both go to metres (degrees for yaw) through those scales.
     label_scale = float(model.metadata.get("label_scale", 1.0))
     scales = np.asarray(model.normaliser.scales, np.float64)
-    labels = np.concatenate(labels) * label_scale
-    report = fit_report(np.concatenate(preds), labels, scales, args.side_m)
+    labels, preds = np.concatenate(labels) * label_scale, np.concatenate(preds)
+    report = fit_report(preds, labels, scales, args.side_m)
     report.update(checkpoint=args.checkpoint, cache=args.cache, samples=int(len(rows)),
                   flow_source=flow_source, flow_steps=int(steps))  # fmt: skip
+    if args.by_family:
+        families = family_of_rows(cache, rows, args.by_family)
+        report["families"] = {
+            name: fit_report(preds[families == name], labels[families == name], scales, args.side_m)
+            for name in sorted(set(families))
+        }
     if args.json:
         print(json.dumps(report, indent=2))
     else:

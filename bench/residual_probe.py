@@ -10,6 +10,14 @@ the same-side rate on labels that move sideways by more than ``--side-m``.
     python bench/residual_probe.py --cache runs/sides-wide/rounds --json
     python bench/residual_probe.py --cache runs/sides-wide/rounds --checkpoint runs/sides-wide/plain
 
+``--features`` picks the inputs (``grey``: the pooled frame, ``state``: the state rows,
+``scene``: the scene readings of processing.scene_inputs), and ``--val`` scores one fit on
+all of ``--cache`` against another cache (e.g. one flown on unseen-val) instead of
+cross-validating:
+
+    python bench/residual_probe.py --cache runs/ship-v22/collect-0,runs/ship-v22/collect-1 \
+        --val runs/v22/val-keep --features state,scene --json
+
 With ``--checkpoint`` the features are instead what that checkpoint's action expert reads:
 its meta-query span z_act (the connector's output, mean over the span, and the span
 flattened), so the two runs say whether the information survives the backbone.
@@ -34,14 +42,44 @@ from cosfly_policy.training.expert_fit import r2
 AXES = ("forward", "left", "up")
 
 
-def features(arrays: dict, pool: int) -> np.ndarray:
-    """(N, F): the newest frame in grey, mean-pooled over pool x pool blocks, and the
-    flattened state rows."""
-    frames = arrays["frames"][:, -1].astype(np.float32).mean(axis=1) / 255.0  # (N, H, W)
-    n, h, w = frames.shape
-    h, w = h // pool * pool, w // pool * pool
-    pooled = frames[:, :h, :w].reshape(n, h // pool, pool, w // pool, pool).mean(axis=(2, 4))
-    return np.concatenate([pooled.reshape(n, -1), arrays["state"].reshape(n, -1)], axis=1)
+FEATURES = ("grey", "state", "scene")
+
+
+def features(arrays: dict, pool: int, kinds=("grey", "state")) -> np.ndarray:
+    """(N, F): of ``kinds``, the newest frame in grey mean-pooled over pool x pool blocks,
+    the flattened state rows, and the scene readings (SampleCache's, from the wire records)."""
+    n, parts = len(arrays["chunk"]), []
+    if "grey" in kinds:
+        frames = arrays["frames"][:, -1].astype(np.float32).mean(axis=1) / 255.0  # (N, H, W)
+        h, w = frames.shape[1] // pool * pool, frames.shape[2] // pool * pool
+        pooled = frames[:, :h, :w].reshape(n, h // pool, pool, w // pool, pool).mean(axis=(2, 4))
+        parts.append(pooled.reshape(n, -1))
+    if "state" in kinds:
+        parts.append(np.asarray(arrays["state"]).reshape(n, -1))
+    if "scene" in kinds:
+        parts.append(scene_rows(arrays))
+    return np.concatenate(parts, axis=1)
+
+
+def scene_rows(arrays: dict) -> np.ndarray:
+    from cosfly_policy.models.cosfly_vla.processing import scene_features
+    from cosfly_policy.training.dagger import wire_record
+
+    rows = []
+    for j in range(len(arrays["chunk"])):
+        window, prior = wire_record(arrays, j)
+        image = np.asarray(arrays["frames"][j, -1]).transpose(1, 2, 0)
+        rows.append(scene_features(image, window.poses[-1], prior).numpy()[0])
+    return np.asarray(rows, np.float32)
+
+
+def ridge_val(x, y, xv, alpha: float):
+    """Predictions on ``xv`` of one ridge fit on all of ``x``."""
+    mu, sd = x.mean(0), x.std(0) + 1e-6
+    a, b = (x - mu) / sd, (xv - mu) / sd
+    ym = y.mean(0)
+    w = np.linalg.solve(a.T @ a + alpha * np.eye(a.shape[1]), a.T @ (y - ym))
+    return b @ w + ym
 
 
 def span_features(checkpoint: str, cache: SampleCache, batch: int = 32) -> list[np.ndarray]:
@@ -87,24 +125,44 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--side-m", type=float, default=2.0)
     p.add_argument("--checkpoint", default="",
                    help="probe this checkpoint's z_act span instead of pixels and state")  # fmt: skip
+    p.add_argument("--features", default="grey,state",
+                   help=f"comma-separated inputs of the probe, of {', '.join(FEATURES)}")  # fmt: skip
+    p.add_argument("--val", default="",
+                   help="score one fit on all of --cache against this cache instead of "
+                   "cross-validating (not with --checkpoint)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     args = p.parse_args(argv)
+    kinds = [k for k in args.features.split(",") if k]
+    if set(kinds) - set(FEATURES) or not kinds:
+        p.error(f"--features: expected some of {', '.join(FEATURES)}, got {args.features!r}")
+    if args.val and args.checkpoint:
+        p.error("--val probes pixels and state, not a checkpoint's span")
 
-    cache = SampleCache([c for c in args.cache.split(",") if c])
-    spans = span_features(args.checkpoint, cache) if args.checkpoint else None
-    xs, ys, groups = [], [], []
-    for g, (arrays, _) in enumerate(cache.shards):
-        xs.append(spans[g] if spans else features(arrays, args.pool))
-        ys.append(arrays["chunk"][:, 0, :3])
-        groups.append(np.full(len(arrays["chunk"]), g))
-    x, y, groups = np.concatenate(xs), np.concatenate(ys), np.concatenate(groups)
+    def load(spec: str):
+        cache = SampleCache([c for c in spec.split(",") if c])
+        spans = span_features(args.checkpoint, cache) if args.checkpoint else None
+        xs, ys, groups = [], [], []
+        for g, (arrays, _) in enumerate(cache.shards):
+            xs.append(spans[g] if spans else features(arrays, args.pool, kinds))
+            ys.append(arrays["chunk"][:, 0, :3])
+            groups.append(np.full(len(arrays["chunk"]), g))
+        return np.concatenate(xs), np.concatenate(ys), np.concatenate(groups)
+
+    x, y, groups = load(args.cache)
+    fit_x, fit_y = x, y
     config = read_checkpoint_config(Path(args.cache.split(",")[0]) / "round-init")[0]
     scales = np.asarray(config.scales.as_tuple()[:3], float)  # model units -> m
     report = {"decisions": int(len(y)), "episodes": int(len(np.unique(groups))),
               "features": int(x.shape[1])}  # fmt: skip
+    if args.val:  # the scores below are on the other cache, one group per episode there
+        x, y, groups = load(args.val)
+        report["val"], report["val_decisions"] = args.val, int(len(y))
     best = None
     for alpha in (float(a) for a in args.alphas.split(",")):
-        pred = ridge_cv(x, y, groups, alpha, args.folds)
+        if args.val:
+            pred = ridge_val(fit_x, fit_y, x, alpha)
+        else:
+            pred = ridge_cv(x, y, groups, alpha, args.folds)
         scores = {axis: r2(y[:, k], pred[:, k]) for k, axis in enumerate(AXES)}
         report[f"ridge_alpha_{alpha:g}"] = scores
         if best is None or scores["left"] > best[0]:

@@ -77,6 +77,28 @@ def test_road_side_reads_where_the_asphalt_lies():
     assert score == pytest.approx(1.0)
 
 
+def test_the_scene_reading_names_the_open_side_in_the_uav_frame():
+    pose, target = np.array([10.0, 0.0, 10.0, 0.0]), np.array([27.0, 0.0])
+    names = scene_cues.SCENE_FEATURES
+    # Road right of the walking line, sky over the left half: the block side is open, left.
+    image = _street_frame(pose, road_left=False, sky_left=True, sky_right=False)
+    reading = dict(zip(names, scene_cues.scene_reading(image, pose, target, np.array([1.0, 0])),
+                       strict=True))  # fmt: skip
+    assert reading["road_side"] == pytest.approx(-1.0) and reading["road_pixels"] > 0.5
+    assert reading["sky_left"] > 0.5 and reading["sky_right"] == 0.0
+    assert reading["block_left"] == 1.0 and reading["open_left"] == 1.0
+    assert reading["block_sky"] == pytest.approx(reading["sky_left"])
+    # Facing against the walk, the block side is on the image's right; its half has no sky.
+    turned = np.array([40.0, 0.0, 10.0, np.pi])
+    image = _street_frame(turned, road_left=False, sky_left=True, sky_right=False)
+    reading = dict(zip(names, scene_cues.scene_reading(image, turned, target, np.array([1.0, 0])),
+                       strict=True))  # fmt: skip
+    assert reading["block_left"] == -1.0 and reading["open_left"] == 0.0
+    # A black frame (pixel-free runs) reads nothing.
+    black = np.zeros_like(image)
+    assert not scene_cues.scene_reading(black, pose, target, np.array([1.0, 0])).any()
+
+
 def test_black_frames_leave_the_prior_as_it_was():
     targets = [[25.0 + 0.65 * i, 0.0] for i in range(5)]
     window = _window(0, [[10.0, 0.0, 10.0, 0.0]] * 5, targets)

@@ -68,3 +68,35 @@ def test_an_expert_with_the_path_refuses_to_answer_without_its_features():
     z = torch.zeros(1, config.queries.num_act, config.connector.out_size)
     with pytest.raises(ValueError, match="direct features"):
         model.action_expert.sample(z, steps=1)
+
+
+def test_scene_inputs_widen_the_path_and_carry_over_starts_them_at_zero():
+    from cosfly_policy.models.cosfly_vla.processing import SCENE_FEATURES, PriorInputs
+
+    torch.manual_seed(0)
+    config = CosFlyVLAConfig.tiny()
+    config.action_expert.direct_pool = 10
+    old = CosFlyVLA(config).eval()
+    wake_zero_inits(old, seed=3, std=0.5)
+    with_scene = CosFlyVLAConfig.from_dict(config.to_dict())
+    with_scene.processing.scene_inputs = True
+    new = carry_over(old, with_scene).eval()
+    width = old.action_expert.direct[0].in_features
+    assert new.action_expert.direct[0].in_features == width + len(SCENE_FEATURES)
+
+    window, _ = synthetic_window(1)
+    seen = PriorInputs(np.zeros((8, 4)), np.array([12.0, 1.0]), np.array([1.2, 0.0]), 0.0, True)
+    inputs = process_window(window, new.config.processing, new.config.scales, seen)
+    assert inputs.scene.shape == (1, len(SCENE_FEATURES))
+    plain = process_window(window, old.config.processing, old.config.scales, seen)
+    assert plain.scene is None
+    # The new columns start at zero: the carried-over expert answers as the old one did.
+    torch.testing.assert_close(_mean_chunk(new, inputs), _mean_chunk(old, plain))
+    # ... and follows the reading once they are trained.
+    with torch.no_grad():
+        new.action_expert.direct[0].weight[:, width:].normal_(0.0, 1.0)
+    moved = inputs.to("cpu")
+    moved.scene = inputs.scene + 1.0
+    assert (_mean_chunk(new, moved) - _mean_chunk(new, inputs)).abs().max() > 1e-4
+    with pytest.raises(ValueError, match="scene inputs"):
+        _mean_chunk(new, plain)

@@ -183,3 +183,27 @@ def test_residual_scale_zero_flies_the_prior_and_one_does_not(converted, tmp_pat
     np.testing.assert_allclose(served.predict(window).chunk, prior, atol=1e-5)
     full = CosFlyVLAPolicy(checkpoint=tmp_path / "moved", flow_source="mean", residual_scale=1)
     assert np.abs(full.predict(window).chunk - prior).max() > 0.5
+
+
+def test_residual_axes_serve_the_sideways_move_alone(converted, tmp_path):
+    import torch
+    from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint, save_checkpoint
+    from cosfly_policy.models.cosfly_vla.processing import rotate_xy
+    from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
+    from cosfly_policy.policies.pursuit import PursuitPolicy
+
+    path, window = converted
+    model = load_checkpoint(path)
+    with torch.no_grad():  # the same residual on every axis
+        model.action_expert.out.bias.copy_(torch.tensor([0.5, -0.5, 0.2, 0.3]))
+    save_checkpoint(model, tmp_path / "moved", {"residual_scale": 1.0})
+    prior = PursuitPolicy().predict(window).chunk
+    sideways = CosFlyVLAPolicy(checkpoint=tmp_path / "moved", flow_source="mean",
+                               residual_axes=[0, 1, 0, 0]).predict(window).chunk  # fmt: skip
+    moved = sideways - prior
+    ego = rotate_xy(moved[:, :2], -float(window.poses[-1][3]))  # (forward, left)
+    np.testing.assert_allclose(ego[:, 0], 0.0, atol=1e-4)
+    np.testing.assert_allclose(moved[:, 2:], 0.0, atol=1e-5)
+    assert np.abs(ego[:, 1]).max() > 0.5
+    with pytest.raises(ValueError, match="4 finite factors"):
+        CosFlyVLAPolicy(checkpoint=tmp_path / "moved", residual_axes=[1, 1, float("nan"), 1])

@@ -31,13 +31,19 @@ def short_suite(tmp_path_factory):
 
 def test_a_cached_sample_equals_process_window_on_live_frames(short_suite, tmp_path):
     from cosfly_policy.models.cosfly_vla.checkpoint import save_checkpoint
-    from cosfly_policy.models.cosfly_vla.processing import make_targets, process_window
+    from cosfly_policy.models.cosfly_vla.processing import (
+        SCENE_FEATURES,
+        make_targets,
+        process_window,
+        scene_features,
+    )
     from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
     from cosfly_policy.runner import ClosedLoopRunner
     from cosfly_policy.training.dagger import (
         DaggerConfig,
         SampleCache,
         init_model,
+        raw_fields,
         to_cached,
         write_shard,
     )
@@ -55,8 +61,8 @@ def test_a_cached_sample_equals_process_window_on_live_frames(short_suite, tmp_p
     for d in run.decisions:
         prior = d.prediction.extra["prior"]
         live.append((process_window(d.window, cfg.processing, cfg.scales, prior), d))
-    samples = [to_cached(i, make_targets(d.expert_chunk, d.truth_box, d.truth_visible))
-               for i, d in live]  # fmt: skip
+    samples = [{**to_cached(i, make_targets(d.expert_chunk, d.truth_box, d.truth_visible)),
+                **raw_fields(d, d.prediction.extra["prior"])} for i, d in live]  # fmt: skip
     write_shard(tmp_path / "cache" / "round-0" / "shard-000", samples, [spec.prompt] * len(live))
     cache = SampleCache(tmp_path / "cache")
     assert len(cache) == len(live) == run.metrics["steps"]
@@ -70,6 +76,15 @@ def test_a_cached_sample_equals_process_window_on_live_frames(short_suite, tmp_p
         assert targets.visible[k] == float(d.truth_visible)
     # The target features were filled in (the target is seen at the start).
     assert inputs.state[:, -1, -1].eq(1.0).all()
+    # The scene readings (processing.scene_inputs) come back from the cached model view and
+    # wire records as the live 640x360 frames gave them: the same sides, close fractions.
+    scene = SampleCache(tmp_path / "cache", scene_inputs=True).batch([0, 1, 2])[0].scene
+    for k, (_, d) in enumerate(live[:3]):
+        want = scene_features(d.window.frames[-1], d.window.poses[-1], d.prediction.extra["prior"])
+        assert want.abs().sum() > 0  # downtown shows sky and asphalt
+        sides = [SCENE_FEATURES.index(n) for n in ("block_left", "open_left")]
+        assert torch.equal(scene[k, sides], want[0, sides])
+        assert (scene[k] - want[0]).abs().max() < 0.15
 
 
 def test_a_corrupt_shard_is_named(tmp_path):

@@ -126,3 +126,27 @@ def test_bad_requests_are_refused_with_their_reason(setup, tmp_path, capsys):
         run(ExpertFitConfig(**base, direct_pool=0), tmp_path / "f", encoded)
     assert main(["--out", str(tmp_path / "e"), "--cache", str(setup / "cache")]) == 2
     assert "needs --init" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="through the direct path"):
+        run(ExpertFitConfig(**base, direct_pool=0, scene_inputs=True), tmp_path / "g")
+    with pytest.raises(ValueError, match="no wire records for scene inputs"):
+        run(ExpertFitConfig(**base, direct_pool=10, scene_inputs=True), tmp_path / "h")
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "i"), "--init", base["init"], "--scene-inputs", "ture"])
+    assert "expected true or false" in capsys.readouterr().err
+
+
+def test_grey_jitter_moves_only_the_pooled_frame_within_its_range():
+    from cosfly_policy.training.expert_fit import direct_batch
+
+    direct = torch.linspace(-1, 1, 40).repeat(6, 1)  # 6 decisions, 30 pooled + 10 other columns
+    pick = torch.tensor([0, 2, 5])
+    gen = torch.Generator().manual_seed(0)
+    assert torch.equal(direct_batch(direct, pick, 0.0, 30, gen), direct[pick])
+    out = direct_batch(direct, pick, 0.5, 30, gen)
+    assert torch.equal(out[:, 30:], direct[pick, 30:])  # the state rows are left alone
+    # per decision one gain and one shift: the pooled columns stay an affine image of the input
+    for row in out[:, :30]:
+        gain, shift = torch.linalg.lstsq(torch.stack([direct[0, :30], torch.ones(30)], 1),
+                                         row[:, None]).solution[:, 0]  # fmt: skip
+        assert 0.5 <= float(gain) <= 1.5 and abs(float(shift)) <= 0.5
+    assert not torch.equal(out[0, :30], out[1, :30])

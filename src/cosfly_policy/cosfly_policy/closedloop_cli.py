@@ -35,6 +35,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--residual-scale", type=float, default=None,
                    help="cosfly-vla with a prior: scale of the learned residual (default: "
                    "the checkpoint's)")  # fmt: skip
+    p.add_argument("--residual-axes", default=None, metavar="F,L,U,Y",
+                   help="a learned policy over a prior: a factor per residual axis (forward, "
+                   "left, up, yaw in the heading frame), e.g. 0,1,0,0 for the sideways "
+                   "move alone (default: the checkpoint's, else 1,1,1,1)")  # fmt: skip
     p.add_argument("--flow-steps", type=int, default=None,
                    help="cosfly-vla: Euler steps of the flow expert (default: the "
                    "checkpoint's)")  # fmt: skip
@@ -112,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
                                               "rng": np.random.default_rng(0)}  # fmt: skip
     shadow_teacher = args.teacher or "expert"  # who flies a --shadow run
     policy = make(args.policy, args.checkpoint, args.pursuit, args.residual_scale, args.flow_steps,
-                  args.flow_source)  # fmt: skip
+                  args.flow_source, args.residual_axes)  # fmt: skip
     runs, shadow = [], []
     t0 = time.monotonic()
     try:
@@ -194,6 +198,7 @@ def make(
     residual_scale=None,
     flow_steps=None,
     flow_source=None,
+    residual_axes=None,
 ):
     """The policy to fly; ``pursuit`` overrides fields of the pursuit policy's config, or
     of a learned policy's action prior (over its checkpoint's ``prior_config``)."""
@@ -203,6 +208,15 @@ def make(
     kw = {}
     if name == "cosfly-vla" and residual_scale is not None:
         kw["residual_scale"] = residual_scale
+    if residual_axes is not None:
+        if name not in DEFAULT_CHECKPOINT_DIRS:
+            raise SystemExit(f"--residual-axes: policy {name} has no learned residual")
+        try:
+            kw["residual_axes"] = [float(v) for v in residual_axes.split(",")]
+        except ValueError:
+            raise SystemExit(
+                f"--residual-axes: expected F,L,U,Y numbers, got {residual_axes!r}"
+            ) from None
     if flow_steps is not None:
         if name != "cosfly-vla":
             raise SystemExit(f"--flow-steps: policy {name} has no flow expert")

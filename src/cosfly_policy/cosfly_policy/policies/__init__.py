@@ -116,6 +116,7 @@ def make_policy(
         config = kw.pop("config", None)
         seed = int(kw.pop("seed", 0))
         prior_overrides = kw.pop("prior_overrides", ())
+        residual_axes = kw.pop("residual_axes", None)
         if kw:
             raise TypeError(f"openvla-style: unexpected keyword(s) {sorted(kw)}")
         if path is not None:
@@ -127,7 +128,8 @@ def make_policy(
             with torch.random.fork_rng(devices=[]):  # leave the caller's RNG alone
                 torch.manual_seed(seed)
                 model = OpenVLAStyle(config or OpenVLAStyleConfig())
-        return OpenVLAStylePolicy(model, device=device, prior_overrides=prior_overrides)
+        return OpenVLAStylePolicy(model, device=device, prior_overrides=prior_overrides,
+                                  residual_axes=residual_axes)  # fmt: skip
     raise ValueError(f"unknown policy {name!r}; expected one of {', '.join(POLICY_NAMES)}")
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +39,17 @@ def action_prior(
     if prior_config is None:
         prior_config = PursuitConfig(**metadata.get("prior_config", {}))
     return PursuitPrior(prior_config.with_overrides(overrides))
+
+
+def served_axes(metadata: dict, residual_axes: Sequence[float] | None = None) -> torch.Tensor:
+    """(4,) the factor of each residual axis (forward, left, up, yaw in the heading frame)
+    it is served with: ``residual_axes``, else the checkpoint metadata's, else all 1.
+    ValueError: not four finite numbers."""
+    axes = residual_axes if residual_axes is not None else metadata.get("residual_axes")
+    values = torch.ones(4) if axes is None else torch.tensor([float(v) for v in axes])
+    if values.shape != (4,) or not torch.isfinite(values).all():
+        raise ValueError(f"residual_axes: expected 4 finite factors, got {list(axes)}")
+    return values
 
 
 def read_prior(
@@ -76,6 +87,10 @@ class CosFlyVLAPolicy:
     residual_scale: with an action prior, the chunk flown is prior + scale x the flow
                  expert's residual; None (default): the checkpoint metadata's
                  ``residual_scale``, else 1. 0 flies the prior alone (the ablation floor).
+    residual_axes: with an action prior, a factor per residual axis (forward, left, up,
+                 yaw in the heading frame) on top of ``residual_scale``; None (default):
+                 the checkpoint metadata's ``residual_axes``, else all 1 (v23: 0, 1, 0, 0
+                 serves the sideways move alone).
     flow_steps:  Euler steps of the flow expert; None (default): the checkpoint
                  metadata's ``flow_steps``, else the model config's (8). From x0 = 0, one
                  step answers the velocity at (0, t = 0), i.e. the regression mean of the
@@ -105,6 +120,7 @@ class CosFlyVLAPolicy:
         residual_scale: float | None = None,
         prior_config: PursuitConfig | None = None,
         prior_overrides: Iterable[str] = (),
+        residual_axes: Sequence[float] | None = None,
     ) -> None:
         if flow_source not in (None, "noise", "mean"):
             raise ValueError(f"flow_source: expected 'noise' or 'mean', got {flow_source!r}")
@@ -126,6 +142,7 @@ class CosFlyVLAPolicy:
         if residual_scale is None:
             residual_scale = float(self.model.metadata.get("residual_scale", 1.0))
         self.residual_scale = float(residual_scale)
+        self.residual_axes = served_axes(self.model.metadata, residual_axes)
         if flow_steps is None:  # a checkpoint may be served at another count than trained
             flow_steps = self.model.metadata.get(
                 "flow_steps", self.model.config.action_expert.flow_steps
@@ -153,8 +170,10 @@ class CosFlyVLAPolicy:
         if self.prior is not None:
             self.prior.reset()
 
-    def _scale(self) -> float:
-        return self.residual_scale if self.config.processing.prior != "none" else 1.0
+    def _scale(self) -> float | torch.Tensor:
+        if self.config.processing.prior == "none":
+            return 1.0
+        return self.residual_scale * self.residual_axes.to(self.device)
 
     def prior_inputs(self, window: Window) -> PriorInputs | None:
         """Advance the prior's track with this window; what the model reads of it."""

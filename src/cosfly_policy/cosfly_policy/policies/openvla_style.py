@@ -27,7 +27,7 @@ tokenizer hash, metadata); loading a checkpoint of another config names the diff
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -62,17 +62,18 @@ from cosfly_policy.models.cosfly_vla.losses import (
     total_loss,
     visibility_loss,
 )
-from cosfly_policy.models.cosfly_vla.modeling import ModelOutput
+from cosfly_policy.models.cosfly_vla.modeling import ModelOutput, scene_of
 from cosfly_policy.models.cosfly_vla.pick import gather_positions
 from cosfly_policy.models.cosfly_vla.processing import (
     ModelInputs,
     Targets,
     chunk_to_wire,
+    num_scene_features,
     num_state_features,
     process_window,
 )
 from cosfly_policy.policies.action_tokenizer import ActionTokenizer
-from cosfly_policy.policies.cosfly_vla_policy import action_prior, read_prior
+from cosfly_policy.policies.cosfly_vla_policy import action_prior, read_prior, served_axes
 from cosfly_policy.policies.pursuit import PursuitConfig
 
 FORMAT = "cosfly-openvla-style"
@@ -199,7 +200,8 @@ class OpenVLAStyle(nn.Module):
         self.horizon, self.action_dim = vla.action_expert.horizon, vla.action_expert.action_dim
         proc, pool = vla.processing, vla.action_expert.direct_pool
         self.direct_pool = pool
-        features = direct_size(proc.frame_size, proc.frames, num_state_features(proc), pool)
+        features = direct_size(proc.frame_size, proc.frames, num_state_features(proc), pool,
+                               num_scene_features(proc))  # fmt: skip
         self.decoder = ActionTokenDecoder(
             dc, vla.queries.num_act, self.horizon * self.action_dim, config.decoder, features
         )
@@ -228,7 +230,8 @@ class OpenVLAStyle(nn.Module):
             for kind in META_QUERY_KINDS
         }
         if self.direct_pool > 0:
-            z["direct"] = direct_features(inputs.frames, inputs.state, self.direct_pool)
+            scene = scene_of(self.config.vla, inputs)
+            z["direct"] = direct_features(inputs.frames, inputs.state, self.direct_pool, scene)
         return z
 
     def forward(
@@ -280,10 +283,13 @@ class OpenVLAStylePolicy:
         device: str | torch.device = "cpu",
         prior_config: PursuitConfig | None = None,
         prior_overrides: Iterable[str] = (),
+        residual_axes: Sequence[float] | None = None,
     ) -> None:
         self.model = model.to(device).eval()
         vla = model.config.vla
         self.prior = action_prior(vla.processing, model.metadata, prior_config, prior_overrides)
+        # A factor per residual axis, as CosFlyVLAPolicy's (only over a prior).
+        self.residual_axes = served_axes(model.metadata, residual_axes)
 
     def reset(self) -> None:
         if self.prior is not None:
@@ -294,8 +300,11 @@ class OpenVLAStylePolicy:
         prior = read_prior(self.prior, window, cfg.processing, cfg.action_expert.horizon)
         inputs = process_window(window, cfg.processing, cfg.scales, prior)
         out = self.model.sample(inputs)
+        answer = out.chunk[0].cpu()
+        if cfg.processing.prior != "none":
+            answer = answer * self.residual_axes
         chunk = chunk_to_wire(
-            out.chunk[0].cpu(), window.poses[-1], cfg.processing, prior, self.model.normaliser
+            answer, window.poses[-1], cfg.processing, prior, self.model.normaliser
         )
         box = (out.box[0].cpu().double().numpy() * BOX_GRID).astype(np.float32)
         pred = Prediction(box=box, visibility=float(out.visibility[0]), chunk=chunk)

@@ -30,6 +30,8 @@ import numpy as np
 from cosfly_sim.camera import DEFAULT_CAMERA, CameraIntrinsics, pixel_rays
 from cosfly_sim.limits import IMAGE_WIDTH
 
+from cosfly_policy.models.cosfly_vla.processing import SCENE_FEATURES
+
 STRIDE = 4  # camera pixels between samples in both directions
 
 
@@ -122,12 +124,36 @@ def image_side(pose: np.ndarray, direction: np.ndarray) -> float:
     return 1.0 if c > 0 else -1.0
 
 
+def scene_reading(
+    image: np.ndarray,
+    pose: np.ndarray,
+    target_xy: np.ndarray,
+    direction: np.ndarray,
+    min_pixels: int = 20,
+) -> np.ndarray:
+    """(len(SCENE_FEATURES),) float32, in that order: where the road and the low skyline
+    are beside a target walking along ``direction`` at ``target_xy``, as seen in ``image``
+    from ``pose``. A frame with neither sky nor asphalt (pixel-free runs) reads all zeros."""
+    pose = np.asarray(pose, np.float64)
+    score, count = road_side(image, pose, target_xy, direction)
+    if count < min_pixels:
+        score = 0.0
+    left, right = skyline_openness(image)
+    block = -float(np.sign(score)) if abs(score) > 0.2 else 0.0
+    half = block * image_side(pose, direction)
+    sky = (left if half > 0 else right) if half != 0.0 else 0.0
+    values = (score, min(count, 200) / 200.0, left, right, half, half * sky, half * (sky >= 0.5))
+    return np.asarray(values, np.float32)
+
+
 __all__ = [
+    "SCENE_FEATURES",
     "asphalt_mask",
     "ground_points",
     "horizon_row",
     "image_side",
     "road_side",
+    "scene_reading",
     "sky_mask",
     "skyline_openness",
 ]

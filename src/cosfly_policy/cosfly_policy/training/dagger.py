@@ -233,12 +233,17 @@ class SampleCache:
 
     ``model_config``: rebuild the state rows and the action target from the shards' wire
     records for this config (an ablation's parameterisation) instead of reading the
-    stored ones."""
+    stored ones. ``scene_inputs``: give each batch the scene readings of its newest
+    frames (processing.scene_features), computed from the cached frame and wire records."""
 
     def __init__(
-        self, root: Path | list[Path], model_config: CosFlyVLAConfig | None = None
+        self,
+        root: Path | list[Path],
+        model_config: CosFlyVLAConfig | None = None,
+        scene_inputs: bool = False,
     ) -> None:
         self.model_config = model_config
+        self.scene_inputs = scene_inputs
         self.shards, self.paths = [], []  # paths: each shard's folder, in the same order
         roots = root if isinstance(root, list) else [root]
         paths = [path for r in roots for path in sorted(Path(r).glob("round-*/shard-*"))]
@@ -283,6 +288,7 @@ class SampleCache:
             state=state,
             state_text=["" for _ in picks],
             prompt=[self.shards[i][1][j] for i, j in picks],
+            scene=self._scene(picks) if self.scene_inputs else None,
         )
         targets = Targets(
             chunk=chunk,
@@ -292,6 +298,19 @@ class SampleCache:
             weight=torch.ones(len(picks)),
         )
         return inputs, targets
+
+    def _scene(self, picks) -> torch.Tensor:
+        from cosfly_policy.models.cosfly_vla.processing import scene_features
+
+        rows = []
+        for i, j in picks:
+            arrays = self.shards[i][0]
+            if "raw_poses" not in arrays:
+                raise ValueError(f"cache shard {self.paths[i]}: no wire records for scene inputs")
+            window, prior = wire_record(arrays, j)
+            image = np.asarray(arrays["frames"][j, -1]).transpose(1, 2, 0)
+            rows.append(scene_features(image, window.poses[-1], prior))
+        return torch.cat(rows)
 
     def _rebuild(self, picks) -> tuple[torch.Tensor, torch.Tensor]:
         from cosfly_policy.models.cosfly_vla.processing import state_features
@@ -372,7 +391,8 @@ def base_normaliser(config: CosFlyVLAConfig) -> ActionNormaliser:
 
 
 def carry_over(old: CosFlyVLA, new_cfg: CosFlyVLAConfig) -> CosFlyVLA:
-    """Every weight of ``old`` that fits ``new_cfg``; new state columns start at zero."""
+    """Every weight of ``old`` that fits ``new_cfg``; new input columns (state rows, direct
+    features) start at zero."""
     model = CosFlyVLA(new_cfg)
     own = model.state_dict()
     for name, value in old.state_dict().items():
@@ -380,7 +400,7 @@ def carry_over(old: CosFlyVLA, new_cfg: CosFlyVLAConfig) -> CosFlyVLA:
             continue
         if own[name].shape == value.shape:
             own[name] = value.clone()
-        elif name.endswith("state_proj.weight"):
+        elif name.endswith(("state_proj.weight", "direct.0.weight")):
             own[name].zero_()
             own[name][:, : value.shape[1]] = value
     model.load_state_dict(own)
@@ -448,6 +468,7 @@ def train_round(
     (the same steps as an uninterrupted run); the caller removes it once the round's
     checkpoint is saved."""
     owner = model.config if isinstance(model, CosFlyVLA) else model.config.vla  # token head
+    cache.scene_inputs = owner.processing.scene_inputs
     weights = owner.loss
     if cfg.action_loss_only:
         owner.loss = replace(weights, box=0.0, vis=0.0)
@@ -828,11 +849,18 @@ def build_parser() -> argparse.ArgumentParser:
         flag, text = f"--{name.replace('_', '-')}", OPTION_HELP[name]
         text += " (default: %(default)s)" if value != "" else ""
         if kind is bool:
-            p.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes"),
-                           default=value, help=text)  # fmt: skip
+            p.add_argument(flag, type=parse_bool, default=value, help=text)
         else:
             p.add_argument(flag, type=kind, default=value, help=text)
     return p
+
+
+def parse_bool(text: str) -> bool:
+    """A boolean option's value: true / false (also 1 / 0, yes / no)."""
+    value = {"1": True, "true": True, "yes": True, "0": False, "false": False, "no": False}
+    if text.lower() not in value:
+        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+    return value[text.lower()]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -46,6 +46,7 @@ from cosfly_policy.training.dagger import (
     anchored_flow,
     carry_over,
     check_mean_anchor,
+    parse_bool,
     scaled_normaliser,
     token_head_over,
 )
@@ -60,6 +61,8 @@ class ExpertFitConfig:
     init: str = ""  # checkpoint whose backbone, connectors and heads are kept (required)
     cache: str = ""  # DAgger run folder(s), comma-separated (required)
     direct_pool: int = -1  # the expert's direct path: -1 the init's, 0 off, N px blocks
+    scene_inputs: bool = False  # add the scene readings to the direct path (v23)
+    grey_jitter: float = 0.0  # per-decision contrast and brightness jitter of the pooled frame
     steps: int = 2000
     batch_size: int = 64
     lr: float = 1e-3
@@ -156,9 +159,17 @@ def prepare_model(cfg: ExpertFitConfig) -> CosFlyVLA:
     the normaliser of its label scale."""
     model = load_checkpoint(cfg.init)
     metadata = dict(model.metadata)
-    if cfg.direct_pool >= 0 and cfg.direct_pool != model.config.action_expert.direct_pool:
+    pool = model.config.action_expert.direct_pool if cfg.direct_pool < 0 else cfg.direct_pool
+    scene = cfg.scene_inputs or model.config.processing.scene_inputs
+    if scene and pool <= 0:
+        raise ValueError("scene inputs go through the direct path: set --direct-pool")
+    if (pool, scene) != (
+        model.config.action_expert.direct_pool,
+        model.config.processing.scene_inputs,
+    ):
         config = type(model.config).from_dict(model.config.to_dict())
-        config.action_expert.direct_pool = cfg.direct_pool
+        config.action_expert.direct_pool = pool
+        config.processing.scene_inputs = scene
         model = carry_over(model, config)
     model.metadata = {**metadata, "flow_source": "mean", "flow_steps": cfg.flow_steps}
     model.normaliser = scaled_normaliser(model.config, label_scale(cfg, metadata))
@@ -209,6 +220,28 @@ def fit_head(
     return losses
 
 
+def pooled_width(model) -> int:
+    """How many leading direct features are the pooled grey frame (action_expert.py)."""
+    config = getattr(model.config, "vla", model.config)
+    pool, (h, w) = config.action_expert.direct_pool, config.processing.frame_size
+    return (h // pool) * (w // pool) if pool > 0 else 0
+
+
+def direct_batch(
+    direct: torch.Tensor | None, pick: torch.Tensor, jitter: float, width: int, gen
+) -> torch.Tensor | None:
+    """The direct features of the decisions ``pick``; with ``jitter`` > 0 the pooled frame
+    (its first ``width`` columns, in [-1, 1]) of each is scaled by U(1 - j, 1 + j) and
+    shifted by U(-j, j), so that the fit reads its pattern rather than its brightness (v23:
+    the unseen families' palettes are not downtown's)."""
+    if direct is None or jitter <= 0 or width <= 0:
+        return None if direct is None else direct[pick]
+    rows = direct[pick]
+    gain = 1.0 + jitter * (2.0 * torch.rand(len(pick), 1, generator=gen) - 1.0)
+    shift = jitter * (2.0 * torch.rand(len(pick), 1, generator=gen) - 1.0)
+    return torch.cat([rows[:, :width] * gain + shift, rows[:, width:]], 1)
+
+
 def train_expert(
     model: CosFlyVLA, data: dict[str, torch.Tensor], rows: torch.Tensor, cfg: ExpertFitConfig
 ) -> list[float]:
@@ -216,11 +249,12 @@ def train_expert(
     are the cached chunks times the label scale."""
     expert = model.action_expert
     scale = label_scale(cfg, model.metadata)
-    direct = data.get("direct")
+    direct, width = data.get("direct"), pooled_width(model)
 
     def batch_loss(pick: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         x1 = data["chunk"][pick] * scale
-        cond = expert.condition(data["z_act"][pick], None if direct is None else direct[pick])
+        features = direct_batch(direct, pick, cfg.grey_jitter, width, gen)
+        cond = expert.condition(data["z_act"][pick], features)
         velocity = partial(expert.velocity, condition=cond)
         loss = flow_matching_loss(velocity, x1, gen, **anchored_flow(cfg.mean_anchor, x1, gen))
         return loss.mean()
@@ -233,11 +267,11 @@ def train_tokens(
 ) -> list[float]:
     """An OpenVLAStyle model's token decoder alone (``fit_head``): cross-entropy on the
     256-bin tokens of the cached (unscaled) chunks."""
-    direct = data.get("direct")
+    direct, width = data.get("direct"), pooled_width(model)
 
     def batch_loss(pick: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         tokens = model.tokenizer.to_bins(data["chunk"][pick]).flatten(1)
-        features = None if direct is None else direct[pick]
+        features = direct_batch(direct, pick, cfg.grey_jitter, width, gen)
         logits = model.decoder.teacher_forced_logits(data["z_act"][pick], tokens, features)
         return F.cross_entropy(logits.transpose(1, 2), tokens)
 
@@ -300,7 +334,7 @@ def run(
         raise ValueError(f"steps and flow_steps: at least 1, got {cfg.steps}, {cfg.flow_steps}")
     model = prepare_model(cfg)
     roots = [Path(c) for c in cfg.cache.split(",") if c]
-    cache = SampleCache(roots)
+    cache = SampleCache(roots, scene_inputs=model.config.processing.scene_inputs)
     if len(cache) == 0:
         raise ValueError(f"no cached decisions under {cfg.cache}")
     ids, numbers = shard_episodes(cache)
@@ -313,9 +347,12 @@ def run(
             length = len(data["chunk"])
         except (OSError, RuntimeError, KeyError, TypeError, pickle.UnpicklingError) as exc:
             raise ValueError(f"{encoded}: not an encoded cache ({exc}); delete it") from exc
-        has_direct = model.action_expert.direct is not None
-        if length != len(cache) or ("direct" in data) != has_direct:
-            raise ValueError(f"{encoded}: encoded for another cache or direct path")
+        width = model.action_expert.direct[0].in_features if model.action_expert.direct else 0
+        got = data["direct"].shape[1] if "direct" in data else 0
+        if length != len(cache) or got != width:
+            raise ValueError(f"{encoded}: encoded for another cache or direct path "
+                             f"({length} decisions, {got} direct features; this fit: "
+                             f"{len(cache)}, {width})")  # fmt: skip
     if data is None:
         data = encode_cache(model, cache)
         if encoded is not None:
@@ -378,7 +415,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the residual_scale the checkpoint is served with (metadata)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     for name, value in asdict(ExpertFitConfig()).items():
-        p.add_argument(f"--{name.replace('_', '-')}", type=type(value), default=value,
+        kind = parse_bool if isinstance(value, bool) else type(value)
+        p.add_argument(f"--{name.replace('_', '-')}", type=kind, default=value,
                        help=f"{OPTION_HELP[name]} (default: {value!r})")  # fmt: skip
     return p
 
@@ -388,6 +426,10 @@ OPTION_HELP = {
     "cache": "DAgger run folder(s) whose decisions it trains on, comma-separated (required)",
     "direct_pool": "the expert's direct path: -1 the init's, 0 off, N the px block it pools "
     "the newest frame over",
+    "grey_jitter": "j > 0: in training, each decision's pooled frame (direct path) scaled by "
+    "U(1-j, 1+j) and shifted by U(-j, j)",
+    "scene_inputs": "true: the direct path also reads the scene readings (the road side and "
+    "the block-side skyline off the newest frame; processing.scene_inputs)",
     "steps": "training steps",
     "batch_size": "decisions per step",
     "lr": "peak learning rate (cosine to 0)",

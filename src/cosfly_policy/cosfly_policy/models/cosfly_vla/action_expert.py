@@ -43,21 +43,26 @@ def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -
     return torch.cat([torch.cos(args), torch.sin(args)], -1)
 
 
-def direct_features(frames: torch.Tensor, state: torch.Tensor, pool: int) -> torch.Tensor:
-    """frames (B, K, 3, h, w) in [0, 1], state (B, K, S) -> (B, (h // pool) (w // pool) + K S):
-    the newest frame in grey, mean-pooled over pool x pool blocks and centred, then the
-    state rows flattened."""
+def direct_features(
+    frames: torch.Tensor, state: torch.Tensor, pool: int, scene: torch.Tensor | None = None
+) -> torch.Tensor:
+    """frames (B, K, 3, h, w) in [0, 1], state (B, K, S) [, scene (B, C)] ->
+    (B, (h // pool) (w // pool) + K S [+ C]): the newest frame in grey, mean-pooled over
+    pool x pool blocks and centred, the state rows flattened, then the scene readings."""
     grey = frames[:, -1].mean(1, keepdim=True)  # (B, 1, h, w)
     pooled = F.avg_pool2d(grey, pool).flatten(1)  # floor: the remainder rows are dropped
-    return torch.cat([2.0 * pooled - 1.0, state.flatten(1)], 1)
+    parts = [2.0 * pooled - 1.0, state.flatten(1)]
+    return torch.cat(parts if scene is None else [*parts, scene.to(pooled.dtype)], 1)
 
 
-def direct_size(frame_size: tuple[int, int], frames: int, state_size: int, pool: int) -> int:
+def direct_size(
+    frame_size: tuple[int, int], frames: int, state_size: int, pool: int, scene_size: int = 0
+) -> int:
     """The width of ``direct_features``; 0 without the path (pool 0)."""
     if pool <= 0:
         return 0
     h, w = frame_size
-    return (h // pool) * (w // pool) + frames * state_size
+    return (h // pool) * (w // pool) + frames * state_size + scene_size
 
 
 def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:

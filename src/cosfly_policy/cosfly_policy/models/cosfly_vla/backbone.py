@@ -112,6 +112,8 @@ class BackboneInputs:
     state:      (B, K, S) float32 normalised numeric state, one row per frame.
     state_text: the same state history as text, one string per sample (for LM backbones).
     text:       the tokenized prompt / think trace.
+    scene:      (B, len(SCENE_FEATURES)) scene readings, or None; not read by the backbone,
+                only by the action expert's direct path (processing.scene_inputs).
     """
 
     frames: torch.Tensor
@@ -120,6 +122,7 @@ class BackboneInputs:
     state: torch.Tensor
     state_text: list[str]
     text: TextBatch
+    scene: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:

@@ -73,6 +73,11 @@ class ProcessingConfig:
     # Action prior: "pursuit" makes the flow expert predict a residual over the trail
     # pursuit chunk (policies/pursuit.py); "none" predicts the chunk itself.
     prior: str = "none"
+    # Scene inputs: the road side and the block-side skyline read off the newest frame
+    # (policies/scene_cues.scene_reading) as extra direct features of the action expert
+    # (needs action_expert.direct_pool > 0; v23 tried them as what tells the open side on
+    # families the model never trained on: a better held-out fit, no closed-loop gain).
+    scene_inputs: bool = False
 
 
 @dataclass

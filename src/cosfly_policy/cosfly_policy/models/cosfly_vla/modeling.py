@@ -40,8 +40,18 @@ from cosfly_policy.models.cosfly_vla.processing import (
     ActionNormaliser,
     ModelInputs,
     Targets,
+    num_scene_features,
     num_state_features,
 )
+
+
+def scene_of(config: CosFlyVLAConfig, inputs) -> torch.Tensor | None:
+    """The batch's scene readings where the config reads them (ValueError if missing)."""
+    if not config.processing.scene_inputs:
+        return None
+    if inputs.scene is None:
+        raise ValueError("this model reads scene inputs (processing.scene_inputs)")
+    return inputs.scene
 
 
 @dataclass
@@ -76,7 +86,8 @@ class CosFlyVLA(nn.Module):
             {k: Connector(d, config.connector) for k in META_QUERY_KINDS}
         )
         proc, pool = config.processing, config.action_expert.direct_pool
-        size = direct_size(proc.frame_size, proc.frames, num_state_features(proc), pool)
+        size = direct_size(proc.frame_size, proc.frames, num_state_features(proc), pool,
+                           num_scene_features(proc))  # fmt: skip
         self.action_expert = ActionExpert(dc, config.action_expert, size)
         self.box_head = BoxHead(dc, config.heads.hidden_size, config.heads.box_frame)
         self.vis_head = VisibilityHead(dc, config.heads.hidden_size)
@@ -101,7 +112,7 @@ class CosFlyVLA(nn.Module):
         inputs = inputs.to(self.device)
         return BackboneInputs(
             inputs.frames, inputs.crop, inputs.crop_box, inputs.state, inputs.state_text,
-            text.to(self.device),
+            text.to(self.device), inputs.scene,
         )  # fmt: skip
 
     def encode(self, binputs: BackboneInputs) -> tuple[dict[str, torch.Tensor], BackboneOutput]:
@@ -116,7 +127,9 @@ class CosFlyVLA(nn.Module):
     def direct_inputs(self, binputs: BackboneInputs) -> torch.Tensor | None:
         """(B, F) what the action expert reads around the backbone, None without it."""
         pool = self.config.action_expert.direct_pool
-        return direct_features(binputs.frames, binputs.state, pool) if pool > 0 else None
+        if pool <= 0:
+            return None
+        return direct_features(binputs.frames, binputs.state, pool, scene_of(self.config, binputs))
 
     def answer_heads(
         self, z: dict[str, torch.Tensor], binputs: BackboneInputs

@@ -43,10 +43,25 @@ ALTITUDE_SCALE_M = 30.0
 TARGET_RANGE_SCALE_M = 30.0
 TARGET_SPEED_SCALE = 2.0  # m/s
 HIDDEN_SCALE_S = 10.0
+# The scene reading (ProcessingConfig.scene_inputs; policies/scene_cues.scene_reading): the
+# prior's two cues read off the newest frame alone, so that a cached decision gives it back.
+SCENE_FEATURES = (
+    "road_side",  # +1 the road is left of the walking line, -1 right (0: too few pixels)
+    "road_pixels",  # sampled asphalt pixels it rests on, of 200
+    "sky_left",  # sky above the horizon in the image's left half
+    "sky_right",  # ... and in its right half
+    "block_left",  # +1 the block side is on the image's left (the UAV's left), -1 right
+    "block_sky",  # block_left x the sky on that half
+    "open_left",  # block_left where that sky is at least half: the open side
+)
 
 
 def num_state_features(cfg: ProcessingConfig) -> int:
     return len(STATE_FEATURES) + (len(TARGET_FEATURES) if cfg.target_features else 0)
+
+
+def num_scene_features(cfg: ProcessingConfig) -> int:
+    return len(SCENE_FEATURES) if cfg.scene_inputs else 0
 
 
 def rotate_xy(xy: np.ndarray, angle: float) -> np.ndarray:
@@ -133,11 +148,13 @@ class ModelInputs:
     state: torch.Tensor  # (B, K, len(STATE_FEATURES)) float32
     state_text: list[str]
     prompt: list[str]
+    scene: torch.Tensor | None = None  # (B, len(SCENE_FEATURES)) with cfg.scene_inputs
 
     def to(self, device: torch.device | str) -> ModelInputs:
+        scene = None if self.scene is None else self.scene.to(device)
         return ModelInputs(
             self.frames.to(device), self.crop.to(device), self.crop_box.to(device),
-            self.state.to(device), self.state_text, self.prompt,
+            self.state.to(device), self.state_text, self.prompt, scene,
         )  # fmt: skip
 
 
@@ -319,7 +336,24 @@ def process_window(
         state=torch.from_numpy(state_features(window, scales, cfg, prior)).unsqueeze(0),
         state_text=[state_text(window)],
         prompt=[window.prompt],
+        scene=scene_features(window.frames[-1], window.poses[-1], prior)
+        if cfg.scene_inputs
+        else None,
     )
+
+
+def scene_features(image: np.ndarray, pose: np.ndarray, prior: PriorInputs | None) -> torch.Tensor:
+    """(1, len(SCENE_FEATURES)): the scene reading (policies/scene_cues.scene_reading) of
+    one frame (H, W, 3) uint8 from ``pose`` (4,), beside the prior's target estimate and
+    walking direction; zeros before the target was seen or while its speed is under
+    0.2 m/s (no walking line)."""
+    # Deferred: the cues back-project through the camera model, whose module loads pybullet.
+    from cosfly_policy.policies.scene_cues import scene_reading
+
+    values = np.zeros(len(SCENE_FEATURES), np.float32)
+    if prior is not None and prior.seen and float(np.hypot(*prior.velocity)) >= 0.2:
+        values = scene_reading(image, pose, prior.target, prior.velocity)
+    return torch.from_numpy(values).unsqueeze(0)
 
 
 def make_targets(
@@ -352,6 +386,7 @@ def collate(items: Sequence[ModelInputs]) -> ModelInputs:
         state=torch.cat([m.state for m in items]),
         state_text=[t for m in items for t in m.state_text],
         prompt=[p for m in items for p in m.prompt],
+        scene=None if any(m.scene is None for m in items) else torch.cat([m.scene for m in items]),
     )
 
 
