@@ -6,7 +6,9 @@ the flow expert answers it as a function of the observation (R^2 above 0) or onl
 marginal (spread near zero, R^2 about 0). Reports, for the first step of the chunk, per
 axis (forward, left, up in m, yaw in degrees; the heading frame): the label's and the prediction's
 standard deviation, R^2, and, where the label moves sideways by more than ``--side-m``, how
-often the prediction moves to the same side.
+often the prediction moves to the same side. ``--by-family SUITE`` adds each map family's
+report, with a table of the whole chunk's sideways move, label against answer, in 3 m
+steps.
 
     python bench/residual_fit.py --checkpoint runs/dagger-v8/round-2/checkpoint \\
         --cache runs/dagger-v8 --samples 512 --json
@@ -30,6 +32,17 @@ import torch
 from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint
 from cosfly_policy.training.dagger import SampleCache
 from cosfly_policy.training.expert_fit import AXES, fit_report
+
+
+def move_table(moves: np.ndarray, step_m: float = 3.0) -> dict[str, dict[str, int]]:
+    """How often a label's whole sideways move (its chunk's sum, m) rounded to ``step_m``
+    met each answer's, as {"label m": {"answer m": count}}."""
+    rounded = (np.round(moves / step_m) * step_m).astype(int)
+    table: dict[str, dict[str, int]] = {}
+    for label, answer in rounded:
+        row = table.setdefault(f"{label:+d}", {})
+        row[f"{answer:+d}"] = row.get(f"{answer:+d}", 0) + 1
+    return table
 
 
 def family_of_rows(cache: SampleCache, rows: np.ndarray, suite: str) -> np.ndarray:
@@ -81,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         "flow_steps", model.config.action_expert.flow_steps
     )
     gen = torch.Generator().manual_seed(args.seed)
-    preds, labels = [], []
+    preds, labels, moves = [], [], []  # moves: (label, answer) sideways sums over the chunk
     with torch.no_grad():
         for start in range(0, len(rows), args.batch):
             inputs, targets = cache.batch([int(r) for r in rows[start : start + args.batch]])
@@ -89,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             out = model.sample(inputs, steps=steps, x0=x0, generator=gen)
             preds.append(out.chunk[:, 0].numpy())
             labels.append(targets.chunk[:, 0].numpy())
+            moves.append(torch.stack([targets.chunk[:, :, 1].sum(1), out.chunk[:, :, 1].sum(1)], 1))
     # The cache holds labels in the unscaled model units; a checkpoint trained with
     # --label-scale predicts them multiplied, and its normaliser's scales are divided to
     # match, so both go to metres (degrees for yaw) through those scales.
@@ -100,10 +114,13 @@ def main(argv: list[str] | None = None) -> int:
                   flow_source=flow_source, flow_steps=int(steps))  # fmt: skip
     if args.by_family:
         families = family_of_rows(cache, rows, args.by_family)
-        report["families"] = {
-            name: fit_report(preds[families == name], labels[families == name], scales, args.side_m)
-            for name in sorted(set(families))
-        }
+        moves = torch.cat(moves).numpy() * scales[1] * np.array([label_scale, 1.0])  # m
+        report["families"] = {}
+        for name in sorted(set(families)):
+            mine = families == name
+            part = fit_report(preds[mine], labels[mine], scales, args.side_m)
+            part["sideways_moves"] = move_table(moves[mine])
+            report["families"][name] = part
     if args.json:
         print(json.dumps(report, indent=2))
     else:
