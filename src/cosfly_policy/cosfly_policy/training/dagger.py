@@ -41,6 +41,7 @@ from cosfly_policy.models.cosfly_vla.checkpoint import (
     CheckpointError,
     is_complete,
     load_checkpoint,
+    read_checkpoint_config,
     read_checkpoint_doc,
     save_checkpoint,
 )
@@ -234,16 +235,20 @@ class SampleCache:
     ``model_config``: rebuild the state rows and the action target from the shards' wire
     records for this config (an ablation's parameterisation) instead of reading the
     stored ones. ``scene_inputs``: give each batch the scene readings of its newest
-    frames (processing.scene_features), computed from the cached frame and wire records."""
+    frames (processing.scene_features), computed once per decision from the cached frame
+    and wire records; None (default): what ``model_config`` reads, else none."""
 
     def __init__(
         self,
         root: Path | list[Path],
         model_config: CosFlyVLAConfig | None = None,
-        scene_inputs: bool = False,
+        scene_inputs: bool | None = None,
     ) -> None:
         self.model_config = model_config
+        if scene_inputs is None:
+            scene_inputs = model_config is not None and model_config.processing.scene_inputs
         self.scene_inputs = scene_inputs
+        self._scene_rows: dict[tuple[int, int], torch.Tensor] = {}  # training revisits rows
         self.shards, self.paths = [], []  # paths: each shard's folder, in the same order
         roots = root if isinstance(root, list) else [root]
         paths = [path for r in roots for path in sorted(Path(r).glob("round-*/shard-*"))]
@@ -302,15 +307,16 @@ class SampleCache:
     def _scene(self, picks) -> torch.Tensor:
         from cosfly_policy.models.cosfly_vla.processing import scene_features
 
-        rows = []
         for i, j in picks:
+            if (i, j) in self._scene_rows:
+                continue
             arrays = self.shards[i][0]
             if "raw_poses" not in arrays:
                 raise ValueError(f"cache shard {self.paths[i]}: no wire records for scene inputs")
             window, prior = wire_record(arrays, j)
             image = np.asarray(arrays["frames"][j, -1]).transpose(1, 2, 0)
-            rows.append(scene_features(image, window.poses[-1], prior))
-        return torch.cat(rows)
+            self._scene_rows[i, j] = scene_features(image, window.poses[-1], prior)
+        return torch.cat([self._scene_rows[pick] for pick in picks])
 
     def _rebuild(self, picks) -> tuple[torch.Tensor, torch.Tensor]:
         from cosfly_policy.models.cosfly_vla.processing import state_features
@@ -468,7 +474,6 @@ def train_round(
     (the same steps as an uninterrupted run); the caller removes it once the round's
     checkpoint is saved."""
     owner = model.config if isinstance(model, CosFlyVLA) else model.config.vla  # token head
-    cache.scene_inputs = owner.processing.scene_inputs
     weights = owner.loss
     if cfg.action_loss_only:
         owner.loss = replace(weights, box=0.0, vis=0.0)
@@ -695,7 +700,8 @@ def run(cfg: DaggerConfig, out: Path) -> Path:
                 log.info("round %d: [%d/%d] %s: %d samples, %d holds", r, k + 1, len(jobs),
                          eid, n, holds)  # fmt: skip
         collect_s = time.monotonic() - t0
-        cache = SampleCache(out)
+        reads_scene = read_checkpoint_config(ckpt)[0].processing.scene_inputs
+        cache = SampleCache(out, scene_inputs=reads_scene)
         trained = rdir / "checkpoint"
         if is_complete(trained):
             # Saved before a stop that came ahead of done.json, or copied in to replay a

@@ -176,10 +176,14 @@ def prepare_model(cfg: ExpertFitConfig) -> CosFlyVLA:
     return model.eval()
 
 
+def vla_config(model):
+    """The CosFlyVLAConfig of a CosFlyVLA model, or the one an OpenVLAStyle model wraps."""
+    return getattr(model.config, "vla", model.config)
+
+
 def direct_pool(model) -> int:
     """The direct path's pool of a CosFlyVLA or OpenVLAStyle model (0: none)."""
-    config = getattr(model.config, "vla", model.config)
-    return config.action_expert.direct_pool
+    return vla_config(model).action_expert.direct_pool
 
 
 def label_scale(cfg: ExpertFitConfig, metadata: dict) -> float:
@@ -222,7 +226,7 @@ def fit_head(
 
 def pooled_width(model) -> int:
     """How many leading direct features are the pooled grey frame (action_expert.py)."""
-    config = getattr(model.config, "vla", model.config)
+    config = vla_config(model)
     pool, (h, w) = config.action_expert.direct_pool, config.processing.frame_size
     return (h // pool) * (w // pool) if pool > 0 else 0
 
