@@ -207,3 +207,77 @@ def test_residual_axes_serve_the_sideways_move_alone(converted, tmp_path):
     assert np.abs(ego[:, 1]).max() > 0.5
     with pytest.raises(ValueError, match="4 finite factors"):
         CosFlyVLAPolicy(checkpoint=tmp_path / "moved", residual_axes=[1, 1, float("nan"), 1])
+
+
+def test_confidence_gain_keeps_an_agreed_answer_and_drops_a_disputed_one():
+    import torch
+    from cosfly_policy.policies.cosfly_vla_policy import confidence_gain
+
+    answer = torch.full((8, 4), 0.4)
+    agreed = answer.expand(6, 8, 4) + 1e-4 * torch.randn(6, 8, 4)
+    disputed = torch.cat([answer.expand(3, 8, 4), -answer.expand(3, 8, 4)])
+    np.testing.assert_allclose(confidence_gain(answer, agreed, 1.0).numpy(), 1.0, atol=1e-4)
+    assert float(confidence_gain(answer, disputed, 1.0).max()) < 0.5
+    np.testing.assert_allclose(confidence_gain(answer, disputed, 0.0).numpy(), 1.0)
+    still = torch.zeros(8, 4)  # no answer and no spread: nothing to shrink
+    np.testing.assert_allclose(confidence_gain(still, still.expand(4, 8, 4), 1.0).numpy(), 1.0)
+
+
+def test_draws_share_the_condition_as_separate_samples_would(converted):
+    import torch
+    from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint
+
+    path, _ = converted
+    expert = load_checkpoint(path).action_expert
+    gen = torch.Generator().manual_seed(0)
+    z_act = torch.randn(2, 16, expert.memory_proj.in_features, generator=gen)
+    direct = None
+    if expert.direct is not None:
+        direct = torch.randn(2, expert.direct[0].in_features, generator=gen)
+    draws = expert.sample_many(
+        z_act, 3, 4, generator=torch.Generator().manual_seed(1), direct=direct
+    )
+    x0 = torch.randn((6, expert.cfg.horizon, expert.cfg.action_dim),
+                     generator=torch.Generator().manual_seed(1))  # fmt: skip
+    for b in range(2):
+        for k in range(3):
+            one = expert.sample(z_act[b : b + 1], 4, x0=x0[b * 3 + k : b * 3 + k + 1],
+                                direct=None if direct is None else direct[b : b + 1])  # fmt: skip
+            torch.testing.assert_close(draws[b, k], one[0], atol=1e-5, rtol=1e-4)
+
+
+def test_the_gate_pulls_the_residual_towards_the_prior_axis_by_axis(converted, tmp_path):
+    import torch
+    from cosfly_policy.models.cosfly_vla.checkpoint import load_checkpoint, save_checkpoint
+    from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
+    from cosfly_policy.policies.pursuit import PursuitPolicy
+
+    path, window = converted
+    model = load_checkpoint(path)
+    with torch.no_grad():  # a residual away from zero whose draws spread with the noise
+        out = model.action_expert.out
+        out.weight.copy_(
+            0.3 * torch.randn(out.weight.shape, generator=torch.Generator().manual_seed(0))
+        )
+        out.bias.copy_(torch.tensor([0.5, -0.5, 0.2, 0.3]))
+    path = tmp_path / "spread"
+    save_checkpoint(model, path)
+    prior = PursuitPolicy().predict(window).chunk
+    plain = CosFlyVLAPolicy(checkpoint=path, flow_source="mean", residual_scale=1.0)
+    gated = CosFlyVLAPolicy(checkpoint=path, flow_source="mean", residual_scale=1.0,
+                            confidence_gate=4.0, gate_draws=6)  # fmt: skip
+    free, held = plain.predict(window), gated.predict(window)
+    gain = held.extra["gate"]
+    assert gain.shape == (4,) and np.all((gain >= 0) & (gain <= 1)) and gain.min() < 0.99
+    # the gain only shrinks: per waypoint the horizontal move (a rotation of the heading
+    # frame's), the vertical one and the yaw are no larger than ungated
+    moved, free_moved = held.chunk - prior, free.chunk - prior
+    horizontal = np.linalg.norm(moved[:, :2], axis=1)
+    assert np.all(horizontal <= np.linalg.norm(free_moved[:, :2], axis=1) + 1e-4)
+    assert np.all(np.abs(moved[:, 2:]) <= np.abs(free_moved[:, 2:]) + 1e-4)
+    assert np.abs(moved - free_moved).max() > 1e-3
+    off = CosFlyVLAPolicy(checkpoint=path, flow_source="mean", residual_scale=1.0,
+                          confidence_gate=0.0)  # fmt: skip
+    np.testing.assert_allclose(off.predict(window).chunk, free.chunk, atol=1e-6)
+    with pytest.raises(ValueError, match="confidence_gate"):
+        CosFlyVLAPolicy(checkpoint=path, confidence_gate=-1.0)

@@ -45,6 +45,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--flow-source", default=None, choices=("mean", "noise"),
                    help="cosfly-vla: integrate the flow from x0 = 0 (mean) or from sampled "
                    "noise, seeded per episode (default: the checkpoint's)")  # fmt: skip
+    p.add_argument("--confidence-gate", type=float, default=None, metavar="C",
+                   help="cosfly-vla: scale each residual axis by m^2 / (m^2 + C v), v the "
+                   "spread of --gate-draws chunks drawn from noise (0: off; default: the "
+                   "checkpoint's)")  # fmt: skip
+    p.add_argument("--gate-draws", type=int, default=None,
+                   help="cosfly-vla: chunks drawn for the confidence gate (default: the "
+                   "checkpoint's, else 8)")  # fmt: skip
     p.add_argument("--history", default="truth", choices=("truth", "predicted"))
     p.add_argument("--no-render", action="store_true",
                    help="skip the camera (only for policies that never read pixels)")  # fmt: skip
@@ -116,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
                                               "rng": np.random.default_rng(0)}  # fmt: skip
     shadow_teacher = args.teacher or "expert"  # who flies a --shadow run
     policy = make(args.policy, args.checkpoint, args.pursuit, args.residual_scale, args.flow_steps,
-                  args.flow_source, args.residual_axes)  # fmt: skip
+                  args.flow_source, args.residual_axes, args.confidence_gate,
+                  args.gate_draws)  # fmt: skip
     runs, shadow = [], []
     t0 = time.monotonic()
     try:
@@ -199,6 +207,8 @@ def make(
     flow_steps=None,
     flow_source=None,
     residual_axes=None,
+    confidence_gate=None,
+    gate_draws=None,
 ):
     """The policy to fly; ``pursuit`` overrides fields of the pursuit policy's config, or
     of a learned policy's action prior (over its checkpoint's ``prior_config``)."""
@@ -221,6 +231,12 @@ def make(
         if name != "cosfly-vla":
             raise SystemExit(f"--flow-steps: policy {name} has no flow expert")
         kw["flow_steps"] = flow_steps
+    for flag, key, value in (("--confidence-gate", "confidence_gate", confidence_gate),
+                             ("--gate-draws", "gate_draws", gate_draws)):  # fmt: skip
+        if value is not None:
+            if name != "cosfly-vla":
+                raise SystemExit(f"{flag}: policy {name} has no flow expert")
+            kw[key] = value
     if flow_source is not None:
         if name != "cosfly-vla":
             raise SystemExit(f"--flow-source: policy {name} has no flow expert")

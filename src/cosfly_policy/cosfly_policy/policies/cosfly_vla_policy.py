@@ -52,6 +52,16 @@ def served_axes(metadata: dict, residual_axes: Sequence[float] | None = None) ->
     return values
 
 
+def confidence_gain(answer: torch.Tensor, draws: torch.Tensor, c: float) -> torch.Tensor:
+    """answer (H_a, 4), draws (K, H_a, 4) in model units -> (4,) gain per axis in [0, 1]:
+    m^2 / (m^2 + c v) with m^2 the answer's mean square and v the draws' mean variance over
+    the chunk (1 where both are 0)."""
+    m2 = answer.pow(2).mean(0)
+    v = draws.var(0, unbiased=True).mean(0)
+    den = m2 + c * v
+    return torch.where(den > 0, m2 / den.clamp_min(1e-12), torch.ones_like(m2))
+
+
 def read_prior(
     prior: PursuitPrior | None, window: Window, processing: ProcessingConfig, horizon: int
 ) -> PriorInputs | None:
@@ -95,6 +105,12 @@ class CosFlyVLAPolicy:
                  metadata's ``flow_steps``, else the model config's (8). From x0 = 0, one
                  step answers the velocity at (0, t = 0), i.e. the regression mean of the
                  labels; more steps follow the flow from the prior's mode.
+    confidence_gate: c >= 0 of the confidence gate on the residual: each axis is scaled by
+                 m^2 / (m^2 + c v), m^2 the served answer's mean square over the chunk and v
+                 the mean variance of ``gate_draws`` chunks drawn from noise on the same
+                 pass (``gate_steps`` Euler steps each), so the flow's own spread pulls an
+                 unsure residual back to the prior; 0 is off. None (default): the checkpoint
+                 metadata's ``confidence_gate``, else 0.
     prior_config: the action prior's geometry (stand-off, view elevation, ...); None
                  (default): the checkpoint metadata's ``prior_config`` fields over
                  ``PursuitConfig()``'s defaults.
@@ -121,6 +137,9 @@ class CosFlyVLAPolicy:
         prior_config: PursuitConfig | None = None,
         prior_overrides: Iterable[str] = (),
         residual_axes: Sequence[float] | None = None,
+        confidence_gate: float | None = None,
+        gate_draws: int | None = None,
+        gate_steps: int | None = None,
     ) -> None:
         if flow_source not in (None, "noise", "mean"):
             raise ValueError(f"flow_source: expected 'noise' or 'mean', got {flow_source!r}")
@@ -153,6 +172,17 @@ class CosFlyVLAPolicy:
         if checkpoint is not None:
             log.info("cosfly-vla: loaded %s (flow_source %s, %d flow step(s), residual x%g)",
                      checkpoint, self.flow_source, self.flow_steps, self.residual_scale)  # fmt: skip
+        meta = self.model.metadata
+        self.confidence_gate = float(
+            meta.get("confidence_gate", 0.0) if confidence_gate is None else confidence_gate
+        )
+        self.gate_draws = int(meta.get("gate_draws", 8) if gate_draws is None else gate_draws)
+        self.gate_steps = int(meta.get("gate_steps", 4) if gate_steps is None else gate_steps)
+        if not (np.isfinite(self.confidence_gate) and self.confidence_gate >= 0):
+            raise ValueError(f"confidence_gate: expected c >= 0, got {confidence_gate}")
+        if self.confidence_gate > 0 and (self.gate_draws < 2 or self.gate_steps < 1):
+            raise ValueError(f"gate_draws >= 2 and gate_steps >= 1 expected, got "
+                             f"{self.gate_draws}, {self.gate_steps}")  # fmt: skip
         self.generator = torch.Generator(self.device)
         self.prior = action_prior(self.config.processing, self.model.metadata, prior_config,
                                   prior_overrides)  # fmt: skip
@@ -193,15 +223,22 @@ class CosFlyVLAPolicy:
             generator=self.generator,
             think=self.think,
             max_think_tokens=self.max_think_tokens,
+            draws=self.gate_draws if self.confidence_gate > 0 else 0,
+            draw_steps=self.gate_steps,
         )
+        chunk = out.chunk[0]
         extra: dict = {"model_ms": (time.perf_counter() - start) * 1000.0, "prior": prior}
+        if out.draws is not None:
+            gain = confidence_gain(chunk, out.draws[0], self.confidence_gate)
+            chunk = chunk * gain
+            extra["gate"] = gain.cpu().numpy()
         if out.think_ids is not None:
             extra["think"] = self.model.backbone.decode(out.think_ids[0])
         pred = Prediction(
             box=(out.box[0].cpu().numpy() * BOX_GRID).astype(np.float32),
             visibility=float(out.visibility[0]),
             chunk=chunk_to_wire(
-                out.chunk[0] * self._scale(),
+                chunk * self._scale(),
                 window.poses[-1],
                 self.config.processing,
                 prior,

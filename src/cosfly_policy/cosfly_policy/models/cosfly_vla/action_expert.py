@@ -190,3 +190,25 @@ class ActionExpert(nn.Module):
         return euler_sample(
             lambda x, t: self.velocity(x, t, condition), x0, steps or self.cfg.flow_steps
         )
+
+    @torch.no_grad()
+    def sample_many(
+        self,
+        z_act: torch.Tensor,
+        samples: int,
+        steps: int | None = None,
+        generator: torch.Generator | None = None,
+        direct: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """(B, M_a, D) -> (B, K, H_a, 4): K chunks from noise per batch row, one condition
+        pass shared by the K (the draws behind the confidence gate)."""
+        b, k = z_act.shape[0], samples
+        pooled, kvs = self.condition(z_act, direct)
+        pooled = pooled.repeat_interleave(k, 0)
+        kvs = [(kk.repeat_interleave(k, 0), vv.repeat_interleave(k, 0)) for kk, vv in kvs]
+        shape = (b * k, self.cfg.horizon, self.cfg.action_dim)
+        x0 = torch.randn(shape, generator=generator, device=z_act.device, dtype=z_act.dtype)
+        x = euler_sample(
+            lambda x, t: self.velocity(x, t, (pooled, kvs)), x0, steps or self.cfg.flow_steps
+        )
+        return x.reshape(b, k, *x.shape[1:])

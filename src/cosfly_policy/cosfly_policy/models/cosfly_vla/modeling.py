@@ -74,6 +74,7 @@ class ModelOutput:
     visibility: torch.Tensor  # (B,) probability
     chunk: torch.Tensor  # (B, H_a, 4) normalised action chunk
     think_ids: list[list[int]] | None = None  # generated traces, when asked for
+    draws: torch.Tensor | None = None  # (B, K, H_a, 4) chunks from noise, when asked for
 
 
 class CosFlyVLA(nn.Module):
@@ -215,9 +216,13 @@ class CosFlyVLA(nn.Module):
         think: bool = False,
         max_think_tokens: int = 64,
         x0: torch.Tensor | None = None,
+        draws: int = 0,
+        draw_steps: int | None = None,
     ) -> ModelOutput:
         """Answer a batch: optional greedy think block, then one backbone pass and
-        ``steps`` (default config, 8) Euler steps of the action expert."""
+        ``steps`` (default config, 8) Euler steps of the action expert; with ``draws`` > 0
+        also that many chunks from noise (``draw_steps`` Euler steps each) on the same
+        pass."""
         think_ids = None
         if think:
             think_ids = self.backbone.generate_think(self.backbone_inputs(inputs), max_think_tokens)
@@ -226,12 +231,18 @@ class CosFlyVLA(nn.Module):
         chunk = self.action_expert.sample(
             z["act"], steps, x0=x0, generator=generator, direct=self.direct_inputs(binputs)
         )
+        drawn = None
+        if draws > 0:
+            drawn = self.action_expert.sample_many(
+                z["act"], draws, draw_steps, generator=generator, direct=self.direct_inputs(binputs)
+            )
         box, visibility = self.answer_heads(z, binputs)
         return ModelOutput(
             box=box,
             visibility=visibility,
             chunk=chunk,
             think_ids=think_ids,
+            draws=drawn,
         )
 
 
