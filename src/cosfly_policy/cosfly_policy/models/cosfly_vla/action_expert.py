@@ -182,14 +182,9 @@ class ActionExpert(nn.Module):
         direct: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """(B, M_a, D) -> (B, H_a, 4) normalised chunk by ``steps`` (default 8) Euler steps."""
-        b = z_act.shape[0]
         if x0 is None:
-            shape = (b, self.cfg.horizon, self.cfg.action_dim)
-            x0 = torch.randn(shape, generator=generator, device=z_act.device, dtype=z_act.dtype)
-        condition = self.condition(z_act, direct)
-        return euler_sample(
-            lambda x, t: self.velocity(x, t, condition), x0, steps or self.cfg.flow_steps
-        )
+            x0 = self._noise(z_act.shape[0], generator, z_act)
+        return self._integrate(self.condition(z_act, direct), x0, steps)
 
     @torch.no_grad()
     def sample_many(
@@ -206,9 +201,14 @@ class ActionExpert(nn.Module):
         pooled, kvs = self.condition(z_act, direct)
         pooled = pooled.repeat_interleave(k, 0)
         kvs = [(kk.repeat_interleave(k, 0), vv.repeat_interleave(k, 0)) for kk, vv in kvs]
-        shape = (b * k, self.cfg.horizon, self.cfg.action_dim)
-        x0 = torch.randn(shape, generator=generator, device=z_act.device, dtype=z_act.dtype)
-        x = euler_sample(
-            lambda x, t: self.velocity(x, t, (pooled, kvs)), x0, steps or self.cfg.flow_steps
-        )
+        x = self._integrate((pooled, kvs), self._noise(b * k, generator, z_act), steps)
         return x.reshape(b, k, *x.shape[1:])
+
+    def _noise(self, n: int, generator: torch.Generator | None, like: torch.Tensor) -> torch.Tensor:
+        shape = (n, self.cfg.horizon, self.cfg.action_dim)
+        return torch.randn(shape, generator=generator, device=like.device, dtype=like.dtype)
+
+    def _integrate(self, condition, x0: torch.Tensor, steps: int | None) -> torch.Tensor:
+        return euler_sample(
+            lambda x, t: self.velocity(x, t, condition), x0, steps or self.cfg.flow_steps
+        )

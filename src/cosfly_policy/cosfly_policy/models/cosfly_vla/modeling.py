@@ -228,13 +228,14 @@ class CosFlyVLA(nn.Module):
             think_ids = self.backbone.generate_think(self.backbone_inputs(inputs), max_think_tokens)
         binputs = self.backbone_inputs(inputs, think_ids=think_ids)
         z, _ = self.encode(binputs)
+        direct = self.direct_inputs(binputs)
         chunk = self.action_expert.sample(
-            z["act"], steps, x0=x0, generator=generator, direct=self.direct_inputs(binputs)
+            z["act"], steps, x0=x0, generator=generator, direct=direct
         )
         drawn = None
         if draws > 0:
             drawn = self.action_expert.sample_many(
-                z["act"], draws, draw_steps, generator=generator, direct=self.direct_inputs(binputs)
+                z["act"], draws, draw_steps, generator=generator, direct=direct
             )
         box, visibility = self.answer_heads(z, binputs)
         return ModelOutput(
