@@ -62,14 +62,9 @@ def features(arrays: dict, pool: int, kinds=("grey", "state")) -> np.ndarray:
 
 
 def scene_rows(arrays: dict) -> np.ndarray:
-    from cosfly_policy.models.cosfly_vla.processing import scene_features
-    from cosfly_policy.training.dagger import wire_record
+    from cosfly_policy.training.dagger import scene_row
 
-    rows = []
-    for j in range(len(arrays["chunk"])):
-        window, prior = wire_record(arrays, j)
-        image = np.asarray(arrays["frames"][j, -1]).transpose(1, 2, 0)
-        rows.append(scene_features(image, window.poses[-1], prior).numpy()[0])
+    rows = [scene_row(arrays, j).numpy()[0] for j in range(len(arrays["chunk"]))]
     return np.asarray(rows, np.float32)
 
 

@@ -305,17 +305,13 @@ class SampleCache:
         return inputs, targets
 
     def _scene(self, picks) -> torch.Tensor:
-        from cosfly_policy.models.cosfly_vla.processing import scene_features
-
         for i, j in picks:
             if (i, j) in self._scene_rows:
                 continue
             arrays = self.shards[i][0]
             if "raw_poses" not in arrays:
                 raise ValueError(f"cache shard {self.paths[i]}: no wire records for scene inputs")
-            window, prior = wire_record(arrays, j)
-            image = np.asarray(arrays["frames"][j, -1]).transpose(1, 2, 0)
-            self._scene_rows[i, j] = scene_features(image, window.poses[-1], prior)
+            self._scene_rows[i, j] = scene_row(arrays, j)
         return torch.cat([self._scene_rows[pick] for pick in picks])
 
     def _rebuild(self, picks) -> tuple[torch.Tensor, torch.Tensor]:
@@ -330,6 +326,16 @@ class SampleCache:
             chunks.append(chunk_to_model(a["raw_expert"][j], window.poses[-1], cfg.processing,
                                          prior, base_normaliser(cfg)))  # fmt: skip
         return torch.from_numpy(np.stack(states)), torch.stack(chunks).float()
+
+
+def scene_row(arrays: dict[str, np.ndarray], j: int) -> torch.Tensor:
+    """(1, len(SCENE_FEATURES)): sample ``j``'s scene reading (processing.scene_features)
+    from its cached newest frame and wire records."""
+    from cosfly_policy.models.cosfly_vla.processing import scene_features
+
+    window, prior = wire_record(arrays, j)
+    image = np.asarray(arrays["frames"][j, -1]).transpose(1, 2, 0)
+    return scene_features(image, window.poses[-1], prior)
 
 
 def wire_record(arrays: dict[str, np.ndarray], j: int):
