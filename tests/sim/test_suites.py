@@ -118,7 +118,7 @@ def test_cli_families(capsys):
     assert suite_main(["families"]) == 0
     assert (
         capsys.readouterr().out.strip()
-        == "downtown,smalltown,suburb,alleys,downtown-mixed,downtown-sides"
+        == "downtown,smalltown,suburb,alleys,downtown-mixed,downtown-sides,city-random"
     )
 
 
@@ -216,3 +216,41 @@ def test_train_sides_lowers_whole_street_sides_of_the_seen_grid(seen, unseen):
     lo, hi = layout.params.low_height
     assert near_low and max(near_low) <= hi + 1e-6
     assert max(near_tall) > hi  # towers stand on the other sides
+
+
+def test_train_random_draws_each_maps_statistics_and_stays_off_the_test_maps(seen, unseen):
+    from cosfly_sim.world.families import (
+        FAMILIES,
+        RANDOM_FAMILY,
+        draw_random_family,
+        get_family,
+    )
+    from cosfly_sim.world.layout import generate_layout
+
+    assert validate_suite("train-random") == []
+    rand = load_suite("train-random")
+    assert {ep.map_family for ep in rand.episodes} == {RANDOM_FAMILY}
+    check_grades(rand.episodes)
+    assert len({ep.map_seed for ep in rand.episodes}) >= 16
+    test_maps = {ep.map_seed for ep in [*seen.episodes, *unseen.episodes]}
+    assert not {ep.map_seed for ep in rand.episodes} & test_maps
+    # The same map seed draws the same statistics and the same layout; others differ.
+    assert draw_random_family(500) == draw_random_family(500)
+    one, again = generate_layout(RANDOM_FAMILY, 500), generate_layout(RANDOM_FAMILY, 500)
+    assert [p.position for p in one.props] == [p.position for p in again.props]
+    assert one.params == draw_random_family(500)
+    drawn = [draw_random_family(seed) for seed in range(500, 524)]
+    roads = np.array([p.road_width for p in drawn])
+    tall = np.array([p.building_height[1] for p in drawn])
+    assert roads.max() - roads.min() > 5.0 and tall.max() - tall.min() > 20.0
+    assert {p.blocks for p in drawn} == {(3, 3), (4, 4), (5, 5)}
+    with pytest.raises(ValueError, match="per map"):
+        get_family(RANDOM_FAMILY)
+    # Its ranges hold every fixed family's road width and height span.
+    for fixed in FAMILIES.values():
+        assert 7.0 <= fixed.road_width <= 17.0
+        assert fixed.building_height[1] <= 16.0 + 42.0
+    # Blocks fit the layout: the drawn block edges are the blocks' sizes.
+    widths = [b.x1 - b.x0 for b in one.blocks.values()]
+    lo, hi = one.params.block_size
+    assert lo - 1e-9 <= min(widths) and max(widths) <= hi + 1e-9

@@ -87,11 +87,11 @@ def spec_problems(data: dict) -> list[str]:
             bad(name, "missing")
     if out:
         return out
-    from .world.families import FAMILIES  # late import keeps episode.py light
+    from .world.families import family_names  # late import keeps episode.py light
 
     if not isinstance(data["episode_id"], str) or not data["episode_id"]:
         bad("episode_id", "must be a non-empty string")
-    if data["map_family"] not in FAMILIES:
+    if data["map_family"] not in family_names():
         bad("map_family", f"unknown family {data['map_family']!r}")
     if (
         not isinstance(data["map_seed"], int)

@@ -30,13 +30,14 @@ from .suites import (
     shipped_path,
     validate_suite,
 )
-from .world.families import SEEN_FAMILY, UNSEEN_FAMILIES, family_names
+from .world.families import RANDOM_FAMILY, SEEN_FAMILY, UNSEEN_FAMILIES, family_names
 
 SEEN_MAPS = list(range(8))  # downtown maps shared by train, seen-test (the seen distribution)
 UNSEEN_MAPS = [100, 101, 102, 103]
 VAL_MAPS = [200, 201, 202, 203]  # unseen families, maps and seeds disjoint from unseen-test
 MIXED_MAPS = [300, 301, 302, 303, 304, 305, 306, 307]  # the training-only widened family
 SIDES_MAPS = [400, 401, 402, 403, 404, 405, 406, 407]  # the training-only low-side family
+RANDOM_MAPS = list(range(500, 524))  # the randomised family: each map draws its statistics
 RL_MAPS = list(range(11))  # the paper's 11 RL maps, all of the seen family here
 
 
@@ -87,6 +88,16 @@ RECIPES: dict[str, list[dict]] = {
             maps=SIDES_MAPS,
             natural=96,
             first_seed=80000,
+        )
+    ],
+    # Training data on maps whose layout statistics are drawn per map (families.py).
+    "train-random": [
+        dict(
+            suite="train-random",
+            family=RANDOM_FAMILY,
+            maps=RANDOM_MAPS,
+            natural=144,
+            first_seed=90000,
         )
     ],
     "rl": [

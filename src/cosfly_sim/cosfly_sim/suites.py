@@ -21,7 +21,16 @@ from .generation import MAX_OCC_RATE, Graded, grade_candidate
 
 SUITE_FORMAT = "cosfly-suite"
 SUITE_VERSION = 1
-SHIPPED = ("seen-test", "unseen-test", "unseen-val", "train", "train-mixed", "train-sides", "rl")
+SHIPPED = (
+    "seen-test",
+    "unseen-test",
+    "unseen-val",
+    "train",
+    "train-mixed",
+    "train-sides",
+    "train-random",
+    "rl",
+)
 
 
 @dataclass

@@ -6,7 +6,10 @@ unseen families differ in layout and occluder statistics (the Town01/03/05 role)
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass, replace
+
+import numpy as np
 
 
 @dataclass(frozen=True)
@@ -179,15 +182,68 @@ FAMILIES["downtown-sides"] = replace(
 
 SEEN_FAMILY = "downtown"
 UNSEEN_FAMILIES = ("smalltown", "suburb", "alleys")
-TRAINING_FAMILIES = (SEEN_FAMILY, "downtown-mixed", "downtown-sides")
+# A training-only family whose statistics are drawn afresh for every map (domain
+# randomisation of the layout): grid, road and sidewalk widths, heights, fill, setbacks,
+# tree rows and their canopies, street furniture and low-rise sides, each from a broad range
+# of what a city block can be. Every fixed family's values fall inside these ranges, so on
+# it a student sees layouts the downtown widenings never draw (narrow and wide streets,
+# small and large blocks, low towns); no test suite uses it, and the test maps and routes
+# stay unseen (docs/model-card.md, "v25").
+RANDOM_FAMILY = "city-random"
+TRAINING_FAMILIES = (SEEN_FAMILY, "downtown-mixed", "downtown-sides", RANDOM_FAMILY)
+
+
+def draw_random_family(seed: int) -> FamilyParams:
+    """The statistics of map ``seed`` of the randomised family; deterministic in the seed."""
+    rng = np.random.default_rng(zlib.crc32(f"{RANDOM_FAMILY}:params:{seed}".encode()))
+
+    def span(lo: float, hi: float, width: tuple[float, float]) -> tuple[float, float]:
+        start = float(rng.uniform(lo, hi))
+        return start, start + float(rng.uniform(*width))
+
+    block_lo, block_hi = span(30.0, 66.0, (6.0, 14.0))
+    blocks = 5 if block_hi < 44.0 else (3 if block_lo > 58.0 else 4)
+    return FamilyParams(
+        name=RANDOM_FAMILY,
+        blocks=(blocks, blocks),
+        block_size=(block_lo, block_hi),
+        road_width=float(rng.uniform(7.0, 17.0)),
+        sidewalk_width=float(rng.uniform(2.5, 5.5)),
+        lots=(2, int(rng.integers(3, 5))),
+        building_height=span(3.5, 16.0, (4.0, 42.0)),
+        building_fill=float(rng.uniform(0.5, 0.97)),
+        setback=span(0.0, 6.0, (0.5, 4.0)),
+        street_tree_spacing=float(rng.uniform(7.0, 13.0)),
+        tree_prob=float(rng.uniform(0.2, 0.95)),
+        yard_trees=int(rng.integers(1, 4)),
+        pole_spacing=float(rng.uniform(14.0, 26.0)),
+        banner_prob=float(rng.uniform(0.0, 0.5)),
+        shelters_per_block=float(rng.uniform(0.3, 1.5)),
+        parked_per_edge=float(rng.uniform(0.6, 2.4)),
+        alley_prob=float(rng.choice([0.0, rng.uniform(0.2, 0.6)])),
+        palette=DOWNTOWN_PALETTE + HOUSE_PALETTE,
+        street_tree_radius=span(1.2, 2.6, (0.5, 1.0)),
+        low_side_prob=float(rng.choice([0.0, rng.uniform(0.2, 0.6)])),
+    )
 
 
 def family_names() -> list[str]:
     """All family names: the seen family, the unseen ones, then the training-only ones."""
-    return list(FAMILIES)
+    return [*FAMILIES, RANDOM_FAMILY]
 
 
 def get_family(name: str) -> FamilyParams:
+    """A fixed family's statistics (the randomised family's are per map: family_params)."""
+    if name == RANDOM_FAMILY:
+        raise ValueError(f"{name!r} draws its statistics per map: use family_params(name, seed)")
     if name not in FAMILIES:
         raise ValueError(f"unknown map family {name!r}; known: {', '.join(family_names())}")
     return FAMILIES[name]
+
+
+def family_params(name: str, map_seed: int) -> FamilyParams:
+    """The statistics map ``map_seed`` of family ``name`` is built from: the family's own,
+    or, for the randomised family, those drawn for that map."""
+    if name == RANDOM_FAMILY:
+        return draw_random_family(map_seed)
+    return get_family(name)

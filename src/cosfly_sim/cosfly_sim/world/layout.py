@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .families import FamilyParams, get_family
+from .families import FamilyParams, family_params
 
 
 @dataclass
@@ -96,7 +96,7 @@ def _rgba(c: tuple[float, float, float], jitter: float, rng: np.random.Generator
 
 
 def generate_layout(family: str, seed: int) -> CityLayout:
-    params = get_family(family)
+    params = family_params(family, seed)
     rng = np.random.default_rng(layout_seed(family, seed))
     nx, ny = params.blocks
     widths = rng.uniform(*params.block_size, size=nx)
