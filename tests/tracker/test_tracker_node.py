@@ -49,7 +49,7 @@ def test_running_node_turns_each_bad_input_into_a_logged_hold(launch, ros_node):
     tracker = launch("cosfly_policy", "tracker", params={"policy": "servo", **FAST})
     sim = FakeSim(ros_node)
     assert sim.wait_for_tracker(), tracker.log()
-    sim.status("node-bad-input")
+    assert sim.handshake("node-bad-input"), tracker.log()
     sim.prompt(PROMPT)
     sim.spin(0.3)
 
@@ -126,6 +126,7 @@ def test_bad_checkpoint_keeps_the_node_alive_publishing_holds(case, launch, ros_
     assert sim.node.spin_until(lambda: "Every decision will be a HOLD" in tracker.log(), 10.0)
     log = tracker.log()
     assert "cannot load policy 'cosfly-vla'" in log and expected_log in log, log
+    assert sim.handshake(f"bad-checkpoint-{case}"), tracker.log()
     sim.prompt(PROMPT)
     sim.spin(0.2)
     sim.step(0)
@@ -139,6 +140,7 @@ def test_unknown_policy_name_is_logged_and_held(launch, ros_node):
     tracker = launch("cosfly_policy", "tracker", params={"policy": "magic", **FAST})
     sim = FakeSim(ros_node)
     assert sim.wait_for_tracker(), tracker.log()
+    assert sim.handshake("unknown-policy"), tracker.log()
     sim.prompt(PROMPT)
     sim.spin(0.2)
     sim.step(0)

@@ -69,15 +69,38 @@ class FakeSim:
             timeout,
         )
 
+    def handshake(self, episode_id: str, tries: int = 10, wait_s: float = 4.0) -> bool:
+        """Fly a throwaway episode until the tracker answers on both output topics, then
+        start ``episode_id`` with empty output lists.
+
+        Matching counts only show our side of each reader/writer pair; the tracker's side
+        can lag on a loaded machine, and a sample sent before it matches is lost (volatile
+        QoS). One answered step proves the inputs reach it and its outputs reach us."""
+        answered = False
+        for k in range(100, 100 + tries):  # step numbers no test decides (logs stay clear)
+            self.status("handshake", planned=1000)
+            self.step(k)
+            if self.node.spin_until(lambda: self.outputs and self.commands, wait_s):
+                answered = True
+                break
+        self.status(episode_id)
+        self.spin(1.5)  # past grace_s: nothing of the throwaway episode is still pending
+        self.outputs.clear()
+        self.commands.clear()
+        self.markers.clear()
+        return answered
+
     def spin(self, seconds: float) -> None:
         self.node.spin_until(lambda: False, seconds)
 
     def prompt(self, text: str) -> None:
         self.pub_prompt.publish(String(data=text))
 
-    def status(self, episode_id: str, state: int = 0, step: int = 0, frame: int = 0) -> None:
+    def status(
+        self, episode_id: str, state: int = 0, step: int = 0, frame: int = 0, planned: int = 60
+    ) -> None:
         msg = EpisodeStatus(header=header(frame), episode_id=episode_id, suite="test")
-        msg.state, msg.step, msg.frame, msg.planned_frames = state, step, frame, 60
+        msg.state, msg.step, msg.frame, msg.planned_frames = state, step, frame, planned
         self.pub_status.publish(msg)
 
     def image(self, f: int, width=W, height=H, encoding="rgb8", step=None) -> None:
