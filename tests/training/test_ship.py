@@ -211,6 +211,42 @@ def test_the_collection_chain_flies_new_episodes_each_time_and_fits_on_all_of_th
         assert stop.value.code == 2
 
 
+def test_prior_collections_are_all_flown_by_the_prior_then_one_fit_learns_them_all(tmp_path):
+    from cosfly_policy.training.dagger import build_parser
+    from cosfly_policy.training.expert_fit import build_parser as expert_parser
+    from cosfly_policy.training.ship import main
+
+    fixed = "train,train-mixed,train-sides"
+    wanted = ((fixed, 192), ("train-random", 144), (fixed, 192))
+    steps = ship_steps(tmp_path / "ship", tmp_path / "data", fit_kind="expert", direct_pool=10,
+                       expert_steps=4000, serve_scale=1.0, prior_collections=wanted)  # fmt: skip
+    assert [s.name for s in steps] == ["sft", "v6", "collect-0", "collect-1", "collect-2", "fit"]
+    collects = [vars(build_parser().parse_args(list(s.argv[1:]))) for s in steps[2:5]]
+    assert all(Path(c["init_from"]) == steps[1].output for c in collects)  # the prior alone
+    assert all(c["beta0"] == 0.5 and not c["keep_residual"] for c in collects)
+    assert [(c["suite"], c["episodes_per_round"]) for c in collects] == list(wanted)
+    assert [c["round_offset"] for c in collects] == [0, 0, 1]  # the fixed set's next block
+    fit = expert_parser().parse_args(list(steps[-1].argv[1:]))
+    assert fit.cache.split(",") == [c["out"] for c in collects] and fit.steps == 4000
+    assert Path(fit.init) == steps[2].output and fit.serve_residual_scale == 1.0
+    assert steps[-1].output == tmp_path / "ship" / "default"
+    with pytest.raises(ValueError, match="one kind"):
+        ship_steps(tmp_path / "s", tmp_path / "d", fit_kind="expert", collections=2,
+                   prior_collections=wanted)  # fmt: skip
+    for flags in (
+        ["--prior-collection", "train:16"],  # the full fit kind has no collections
+        ["--fit-kind", "expert", "--prior-collection", "train"],  # no episode count
+        ["--fit-kind", "expert", "--prior-collection", "no-such-suite:16"],
+        ["--fit-kind", "expert", "--prior-collection", "train:100", "--prior-collection",
+         "train:96"],  # another count: the blocks would overlap
+        ["--fit-kind", "expert", "--prior-collection", "train-random:100",
+         "--prior-collection", "train-random:100"],  # 200 of its 144 episodes
+    ):  # fmt: skip
+        with pytest.raises(SystemExit) as stop:
+            main(["--out", str(tmp_path / "ship"), *flags, "--dry-run"])
+        assert stop.value.code == 2, flags
+
+
 def test_an_unknown_rounds_suite_is_refused_before_any_step(tmp_path, capsys):
     from cosfly_policy.training.ship import main
 

@@ -28,6 +28,12 @@ collections that only fly and cache (``dagger --steps-per-round 0``), each on ne
 and each followed by an expert-fit on everything collected so far, the next collection
 flown by that fit (``collection_steps``; model card v22).
 
+``--prior-collection NAMES:EPISODES`` (repeatable, with ``--fit-kind expert``) replaces
+them by collections that are all flown by the v6 export's prior alone (the teacher mixed in
+at 0.5), a suite set named twice flying its next episodes, and one expert-fit on all of
+them (``prior_collection_steps``; model card v25's fit-all: the fixed families twice and
+``train-random`` once).
+
 ``--export`` copies the result (the ``fit`` step's export) to a checkpoint folder, e.g. the
 package's ``checkpoints/default``. Per-step wall times go to ``ship.json`` in the run folder.
 """
@@ -93,6 +99,7 @@ def ship_steps(
     collections: int = 0,
     collection_episodes: int = 192,
     serve_scale: float = 0.5,
+    prior_collections: tuple[tuple[str, int], ...] = (),
 ) -> list[Step]:
     """The chain under run folder ``out``; each step starts from the previous one's output.
 
@@ -110,11 +117,15 @@ def ship_steps(
     "expert") replaces the rounds and the fit by that many collections of
     ``collection_episodes`` each, every one followed by an expert-fit on all decisions so
     far (``collection_steps``). ``serve_scale``: the residual scale the product is served
-    at (its metadata), and the one the later collections fly their fit at."""
+    at (its metadata), and the one the later collections fly their fit at.
+    ``prior_collections`` ((suites, episodes), ...) instead: every collection flown by the
+    v6 export's prior, then one expert-fit on all of them (``prior_collection_steps``)."""
     if fit_kind not in FIT_KINDS:
         raise ValueError(f"fit kind: one of {FIT_KINDS}, got {fit_kind!r}")
-    if collections and fit_kind != "expert":
+    if (collections or prior_collections) and fit_kind != "expert":
         raise ValueError("collections: the expert fit kind's chain (fit kind 'expert')")
+    if collections and prior_collections:
+        raise ValueError("collections and prior collections: one kind of chain at a time")
     sft, v6, rounds = out / "sft-v1", out / "v6", out / "dagger-v8"
     relabelled = out / "dagger-v8-relabel"
     view = f" --view {shlex.quote(v6_view)}" if v6_view else ""
@@ -152,6 +163,11 @@ def ship_steps(
             v6,
         ),
     ]
+    if prior_collections:
+        return common + prior_collection_steps(
+            out, v6, learned + teacher, workers, prior_collections, direct_pool, expert_steps,
+            serve_scale,
+        )  # fmt: skip
     if collections:
         return common + collection_steps(
             out, v6, learned + teacher, suite, workers, collections, collection_episodes,
@@ -240,6 +256,103 @@ def ship_steps(
     return steps
 
 
+def _collect_step(
+    run: Path, init: Path, labels: str, suite: str, offset: int, episodes: int, beta: float,
+    workers: int, carried: str = "",
+) -> Step:  # fmt: skip
+    """One fly-and-cache collection (``dagger --steps-per-round 0``): ``episodes`` episodes
+    of ``suite``, block ``offset`` of its seeded order, the teacher mixed in at ``beta``."""
+    return Step(
+        run.name,
+        f"fly and cache {episodes} episodes of {suite}, the teacher mixed in at {beta:g}",
+        _argv(
+            "dagger --init-from {init} --teacher correction " + labels + " --suite {suite} "
+            "--rounds 1 --round-offset {offset} --episodes-per-round {episodes} "
+            "--steps-per-round 0 --beta0 {beta} --view 160x90 --workers {workers} "
+            "--out {run}" + carried,
+            init=init,
+            suite=suite,
+            offset=offset,
+            episodes=episodes,
+            beta=beta,
+            workers=workers,
+            run=run,
+        ),
+        run / "round-0" / "checkpoint",
+        run / "round-0" / "done.json",
+    )
+
+
+def _expert_fit_step(
+    name: str, init: Path, caches: list[str], fit: Path, encoded: Path, direct_pool: int,
+    expert_steps: int, serve_scale: float,
+) -> Step:  # fmt: skip
+    """``expert-fit`` on ``caches``: the action expert alone, the backbone frozen."""
+    return Step(
+        name,
+        f"the action expert alone on {len(caches)} collection(s), {expert_steps} steps, "
+        f"direct path {direct_pool}, served at residual {serve_scale:g}, one flow step",
+        _argv(
+            "expert-fit --init {init} --cache {cache} --direct-pool {pool} "
+            "--steps {steps} --encoded {encoded} --out {fit} "
+            "--serve-residual-scale {scale}",
+            scale=serve_scale,
+            init=init,
+            cache=",".join(caches),
+            pool=direct_pool,
+            steps=expert_steps,
+            encoded=encoded,
+            fit=fit,
+        ),
+        fit,
+        fit / "expert_fit.json",
+    )
+
+
+def prior_collection_steps(
+    out: Path,
+    init: Path,
+    labels: str,
+    workers: int,
+    collections: tuple[tuple[str, int], ...],
+    direct_pool: int,
+    expert_steps: int,
+    serve_scale: float,
+) -> list[Step]:
+    """Collections that are all flown by the v6 export's prior alone (``init``, the teacher
+    mixed in at 0.5), then one expert-fit on every one of them from collection 0's
+    checkpoint (the v6 weights), the backbone frozen; the product is ``out/default``
+    (model card v25: fit-all). A suite set named again flies its next block of episodes."""
+    steps, caches, seen = [], [], {}
+    for k, (suite, episodes) in enumerate(collections):
+        offset = seen.get(suite, 0)
+        seen[suite] = offset + 1
+        run = out / f"collect-{k}"
+        steps.append(_collect_step(run, init, labels, suite, offset, episodes, 0.5, workers))
+        caches.append(str(run))
+    steps.append(
+        _expert_fit_step(
+            "fit",
+            steps[0].output,
+            caches,
+            out / "default",
+            out / "fit-encoded.pt",
+            direct_pool,
+            expert_steps,
+            serve_scale,
+        )  # fmt: skip
+    )
+    return steps
+
+
+def parse_prior_collection(text: str) -> tuple[str, int]:
+    """``NAMES:EPISODES`` (e.g. ``train,train-mixed:192``) as (suites, episodes)."""
+    suite, sep, count = text.rpartition(":")
+    if not sep or not suite or not count.isdigit() or int(count) < 1:
+        raise ValueError(f"{text!r}: expected SUITES:EPISODES, e.g. train,train-mixed:192")
+    return suite, int(count)
+
+
 def collection_steps(
     out: Path,
     init: Path,
@@ -269,48 +382,21 @@ def collection_steps(
             else ""
         )
         steps.append(
-            Step(
-                f"collect-{k}",
-                f"fly and cache {episodes} episodes, the teacher mixed in at {0.5 / 2**k:g}",
-                _argv(
-                    "dagger --init-from {fly} --teacher correction " + labels + " --suite "
-                    "{suite} --rounds 1 --round-offset {k} --episodes-per-round {episodes} "
-                    "--steps-per-round 0 --beta0 {beta} --view 160x90 --workers {workers} "
-                    "--out {run}" + carried,
-                    fly=fly,
-                    suite=suite,
-                    k=k,
-                    episodes=episodes,
-                    beta=0.5 / 2**k,
-                    workers=workers,
-                    run=run,
-                ),
-                run / "round-0" / "checkpoint",
-                run / "round-0" / "done.json",
-            )
+            _collect_step(run, fly, labels, suite, k, episodes, 0.5 / 2**k, workers, carried)
         )
         caches.append(str(run))
         fit = out / "default" if k == collections - 1 else out / f"expert-{k}"
         steps.append(
-            Step(
+            _expert_fit_step(
                 f"fit-{k}",
-                f"the action expert alone on collections 0-{k}, {expert_steps} steps, direct "
-                f"path {direct_pool}, served at residual {serve_scale:g}, one flow step",
-                _argv(
-                    "expert-fit --init {init} --cache {cache} --direct-pool {pool} "
-                    "--steps {steps} --encoded {encoded} --out {fit} "
-                    "--serve-residual-scale {scale}",
-                    scale=serve_scale,
-                    init=run / "round-0" / "checkpoint" if k == 0 else fly,
-                    cache=",".join(caches),
-                    pool=direct_pool,
-                    steps=expert_steps,
-                    encoded=out / f"expert-{k}-encoded.pt",
-                    fit=fit,
-                ),
+                run / "round-0" / "checkpoint" if k == 0 else fly,
+                list(caches),
                 fit,
-                fit / "expert_fit.json",
-            )
+                out / f"expert-{k}-encoded.pt",
+                direct_pool,
+                expert_steps,
+                serve_scale,
+            )  # fmt: skip
         )
         fly = fit
     return steps
@@ -348,7 +434,8 @@ def build_parser() -> argparse.ArgumentParser:
         + " Resumable: rerun it to continue; finished steps are skipped.",
         epilog="Steps: sft (cosfly-train all), v6, rounds, fit (cosfly-train dagger); with "
         "--fit-set also relabel (cosfly-train relabel) before the fit; with --collections N "
-        "sft, v6, then collect-k and fit-k (cosfly-train dagger, expert-fit) for k < N. "
+        "sft, v6, then collect-k and fit-k (cosfly-train dagger, expert-fit) for k < N; with "
+        "--prior-collection sft, v6, collect-k for each, then one fit. "
         "On 2 free cores, as one command: the defaults 2 h 14 min, --v6-view 160x90 "
         "--round-steps 400 2 h 20 min (docs/training.md).",
     )
@@ -393,6 +480,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--collection-episodes", type=int, default=192,
                    help="with --collections: episodes each collection flies, new ones every "
                    "time (default: %(default)s)")  # fmt: skip
+    p.add_argument("--prior-collection", action="append", default=[], metavar="SUITES:EPISODES",
+                   help="with --fit-kind expert: instead of the rounds and the fit, a "
+                   "collection flown by the v6 export's prior alone (repeatable; a suite set "
+                   "named again flies its next episodes), then one expert-fit on all of them, "
+                   "e.g. train,train-mixed,train-sides:192 (default: none)")  # fmt: skip
     p.add_argument("--serve-residual-scale", type=float, default=0.5,
                    help="the residual scale the product is served at (its metadata; the "
                    "later collections also fly at it; default: %(default)s)")  # fmt: skip
@@ -422,6 +514,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--round-steps: with --collections there are no correction rounds")
     if not args.collections and args.collection_episodes != 192:
         parser.error("--collection-episodes belongs to --collections")
+    try:
+        prior_collections = tuple(parse_prior_collection(t) for t in args.prior_collection)
+    except ValueError as err:
+        parser.error(f"--prior-collection: {err}")
+    if prior_collections and (args.fit_kind != "expert" or args.collections):
+        parser.error("--prior-collection belongs to --fit-kind expert, without --collections")
+    if prior_collections and (args.fit_set or args.round_steps != 800):
+        parser.error("--fit-set and --round-steps: a prior-collection chain has no rounds")
     if args.direct_pool < 0:
         parser.error("--direct-pool must be 0 (off) or a px block size")
     if args.fit_kind != "expert" and (args.direct_pool or args.expert_steps != 3000):
@@ -452,14 +552,29 @@ def main(argv: list[str] | None = None) -> int:
                     check()
             except (ValueError, FileNotFoundError) as err:
                 parser.error(f"{flag}: {err}")
-    if args.collections:
+    if args.collections or prior_collections:
         from cosfly_sim.suites import load_suite
 
-        total = sum(len(load_suite(name).episodes) for name in args.suite.split(","))
-        if args.collections * args.collection_episodes > total:
-            parser.error(f"--collections {args.collections} x --collection-episodes "
-                         f"{args.collection_episodes}: more than the {total} episodes of "
-                         f"{args.suite}")  # fmt: skip
+        def episodes_of(suites: str) -> int:
+            try:
+                return sum(len(load_suite(name).episodes) for name in suites.split(","))
+            except (ValueError, FileNotFoundError) as err:
+                parser.error(f"--prior-collection {suites}: {err}")
+
+        if args.collections:
+            total = episodes_of(args.suite)
+            if args.collections * args.collection_episodes > total:
+                parser.error(f"--collections {args.collections} x --collection-episodes "
+                             f"{args.collection_episodes}: more than the {total} episodes of "
+                             f"{args.suite}")  # fmt: skip
+        for suites in {suites for suites, _ in prior_collections}:
+            counts = [n for name, n in prior_collections if name == suites]
+            if len(set(counts)) > 1:
+                parser.error(f"--prior-collection {suites}: named again with another episode "
+                             "count (its blocks would overlap)")  # fmt: skip
+            if sum(counts) > (total := episodes_of(suites)):
+                parser.error(f"--prior-collection {suites}: {sum(counts)} episodes asked, "
+                             f"{total} in those suites")  # fmt: skip
     out = Path(args.out)
     steps = ship_steps(
         out,
@@ -477,6 +592,7 @@ def main(argv: list[str] | None = None) -> int:
         args.collections,
         args.collection_episodes,
         args.serve_residual_scale,
+        prior_collections,
     )
     if args.dry_run:
         for step in steps:
