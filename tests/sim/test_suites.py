@@ -246,10 +246,12 @@ def test_train_random_draws_each_maps_statistics_and_stays_off_the_test_maps(see
     assert {p.blocks for p in drawn} == {(3, 3), (4, 4), (5, 5)}
     with pytest.raises(ValueError, match="per map"):
         get_family(RANDOM_FAMILY)
-    # Its ranges hold every fixed family's road width and height span.
-    for fixed in FAMILIES.values():
-        assert 7.0 <= fixed.road_width <= 17.0
-        assert fixed.building_height[1] <= 16.0 + 42.0
+    # Its draws reach past every fixed family's road widths and tallest buildings.
+    many = [draw_random_family(seed) for seed in range(1000)]
+    fixed = list(FAMILIES.values())
+    assert min(p.road_width for p in many) <= min(f.road_width for f in fixed)
+    assert max(p.road_width for p in many) >= max(f.road_width for f in fixed)
+    assert max(p.building_height[1] for p in many) >= max(f.building_height[1] for f in fixed)
     # Blocks fit the layout: the drawn block edges are the blocks' sizes.
     widths = [b.x1 - b.x0 for b in one.blocks.values()]
     lo, hi = one.params.block_size

@@ -555,14 +555,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.collections or prior_collections:
         from cosfly_sim.suites import load_suite
 
-        def episodes_of(suites: str) -> int:
+        def episodes_of(suites: str, flag: str) -> int:
             try:
                 return sum(len(load_suite(name).episodes) for name in suites.split(","))
             except (ValueError, FileNotFoundError) as err:
-                parser.error(f"--prior-collection {suites}: {err}")
+                parser.error(f"{flag} {suites}: {err}")
 
         if args.collections:
-            total = episodes_of(args.suite)
+            total = episodes_of(args.suite, "--suite")
             if args.collections * args.collection_episodes > total:
                 parser.error(f"--collections {args.collections} x --collection-episodes "
                              f"{args.collection_episodes}: more than the {total} episodes of "
@@ -572,7 +572,7 @@ def main(argv: list[str] | None = None) -> int:
             if len(set(counts)) > 1:
                 parser.error(f"--prior-collection {suites}: named again with another episode "
                              "count (its blocks would overlap)")  # fmt: skip
-            if sum(counts) > (total := episodes_of(suites)):
+            if sum(counts) > (total := episodes_of(suites, "--prior-collection")):
                 parser.error(f"--prior-collection {suites}: {sum(counts)} episodes asked, "
                              f"{total} in those suites")  # fmt: skip
     out = Path(args.out)
