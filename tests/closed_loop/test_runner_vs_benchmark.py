@@ -8,9 +8,25 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 FRAMES = 20  # 3 executed decision steps
+
+
+def grey_window():
+    """A 5-frame window of noisy grey frames, the UAV flying forward at 20 m, the target's
+    box fixed in the image centre."""
+    from cosfly_policy.interface import Window
+    from cosfly_sim.limits import HISTORY_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
+
+    rng = np.random.default_rng(0)
+    k = HISTORY_FRAMES
+    frames = rng.integers(60, 120, (k, IMAGE_HEIGHT, IMAGE_WIDTH, 3), dtype=np.uint8)
+    poses = np.stack([np.arange(k) * 0.8, np.zeros(k), np.full(k, 20.0), np.zeros(k)], 1)
+    boxes = np.tile([480.0, 450.0, 520.0, 550.0], (k - 1, 1))
+    return Window(frames, "Follow the pedestrian.", poses, boxes, np.ones(k - 1, bool),
+                  step=0, stamp=0.0)  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +75,6 @@ def test_in_process_metrics_match_the_ros_benchmark(short_suite, tmp_path, polic
 
 
 def test_a_failing_policy_is_held_and_counted(short_suite):
-    import numpy as np
     from cosfly_policy.interface import Prediction
     from cosfly_policy.runner import ClosedLoopRunner
 
@@ -144,3 +159,16 @@ def test_pursuit_overrides_reach_a_learned_policys_prior():
     assert make("cosfly-vla", None, flow_source="noise").flow_source == "noise"
     with pytest.raises(SystemExit, match="no flow expert"):
         make("pursuit", None, flow_source="noise")
+    # --seed picks the flow noise: drawn from noise, two seeds answer the same window with
+    # different chunks, and one seed answers it the same way again after a reset.
+    window = grey_window()
+    chunks = {}
+    for seed in (0, 1):
+        policy = make("cosfly-vla", None, flow_source="noise", seed=seed)
+        assert policy.seed == seed
+        chunks[seed] = policy.predict(window).chunk
+        policy.reset()
+        np.testing.assert_array_equal(policy.predict(window).chunk, chunks[seed])
+    assert not np.allclose(chunks[0], chunks[1])
+    with pytest.raises(SystemExit, match="no flow expert"):
+        make("servo", None, seed=1)

@@ -47,6 +47,12 @@ def test_overfit_drives_all_losses_down():
 
     before, err_before = evaluate()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=0.0)
+    # At a constant 1e-3 the last steps swing (box 1.57 at step 125, 2.08 at step 150 on one
+    # 2-core machine, 1.40 or 1.63 on others), so the final point is a matter of the CPU's
+    # float kernels; the last 50 steps decay the rate to a tenth, and it settles.
+    decay = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda i: 1.0 if i < 100 else 1.0 - 0.9 * (i - 100) / 50
+    )
     gen = torch.Generator().manual_seed(0)
     for _ in range(150):
         loss = model(inputs, targets, generator=gen)
@@ -54,12 +60,12 @@ def test_overfit_drives_all_losses_down():
         loss.total.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
+        decay.step()
     after, err_after = evaluate()
-    # Measured (150 steps): act 2.13 -> 1.36, box 1.97 -> 1.40, vis 0.97 -> 0.003,
-    # lm 6.3 -> 0.73, sampled chunk error 0.83 -> 0.44. The flow and box terms fall more
-    # slowly: the spans must first learn to tell the four windows apart. The box term is
-    # the most sensitive to the CPU's float kernels: 1.97 -> 1.63 on another 2-core machine
-    # of this kind with the same seed, so its bound is looser.
+    # Measured (150 steps, the decay included): act 2.13 -> 1.41, box 1.97 -> 1.42,
+    # vis 0.97 -> 0.003, lm 6.3 -> 0.87, sampled chunk error 0.83 -> 0.45. The flow and box
+    # terms fall more slowly: the spans must first learn to tell the four windows apart,
+    # and the box term stays the most sensitive to the float kernels, so its bound is looser.
     ratios = {"act": 0.75, "box": 0.88, "vis": 0.5, "lm": 0.5}
     for term, ratio in ratios.items():
         assert after[term] < ratio * before[term], (term, before[term], after[term])

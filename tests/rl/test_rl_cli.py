@@ -31,6 +31,14 @@ def test_bad_config_is_a_clear_error(tmp_path):
         rl_cli.build_config(None, ["k=0"], None)
     with pytest.raises(SystemExit, match="bad value"):
         rl_cli.build_config(None, ["sigma=fast"], None)
+    with pytest.raises(SystemExit, match="100x10 is not 640x360"):
+        rl_cli.build_config(None, ["view=100x10"], None)
+    with pytest.raises(SystemExit, match="anchor: expected"):
+        rl_cli.build_config(None, ["anchor=teacher"], None)
+    with pytest.raises(SystemExit, match="settings of the correction anchor"):
+        rl_cli.build_config(None, ["anchor_overrides=keep_prior_path=true"], None)
+    with pytest.raises(SystemExit, match="nope"):
+        rl_cli.build_config(None, ["anchor=correction", "anchor_overrides=nope=1"], None)
     cfg_file = tmp_path / "rl.yaml"
     cfg_file.write_text("k: 2\nsigma: 0.05\nray: local\n")
     cfg = rl_cli.build_config(str(cfg_file), ["k=3"], str(tmp_path / "out"))

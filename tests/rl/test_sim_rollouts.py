@@ -107,3 +107,56 @@ def test_shortened_suite_episodes_keep_their_stored_expert_path_prefix():
         assert np.all(np.isfinite(env.expert_chunk()))
     finally:
         env.close()
+
+
+def test_rollouts_on_the_model_view_render_only_what_the_model_consumes(spec):
+    from cosfly_policy.rl.rollout import RolloutTask
+
+    factory = VLAFactory(checkpoint="random", config=CosFlyVLAConfig.tiny().to_dict(), seed=0,
+                         view="160x90")  # fmt: skip
+    env = factory.build_env()
+    try:
+        window = env.reset(RolloutTask(spec, 0, 0, 0, False, 0, 0.1))
+        assert window.frames.shape == (5, 90, 160, 3) and window.view_scale == 4
+        step = env.step(np.zeros((8, 4), np.float32), None)
+        assert np.isfinite(step.reward) and step.obs.frames.shape == (5, 90, 160, 3)
+    finally:
+        env.close()
+
+
+def test_the_correction_anchor_corrects_the_policys_own_prior(spec):
+    from cosfly_policy.rl.rollout import RolloutTask
+
+    config = CosFlyVLAConfig.tiny()
+    config.processing.prior = "pursuit"  # the flow expert answers a residual over the trail
+    factory = VLAFactory(checkpoint="random", config=config.to_dict(), seed=0, render=False,
+                         anchor="correction", anchor_overrides="keep_prior_path=true")  # fmt: skip
+    env, actor = factory.build_env(), factory.build_actor()
+    try:
+        seen = actor.observe(env.reset(RolloutTask(spec, 0, 0, 1, True, 0, 0.1)))
+        assert env.loop.env.corrector.cfg.keep_prior_path
+        assert seen.prior is not None and seen.prior.shape == (8, 4)
+        anchor = env.expert_chunk(seen.prior)
+        np.testing.assert_array_equal(anchor, env.loop.env.corrected_chunk(seen.prior))
+        assert not np.allclose(anchor, env.loop.env.expert_chunk())  # not the expert's move
+    finally:
+        env.close()
+
+
+def test_the_export_is_served_as_rl_flew_it(tmp_path):
+    """The shipped default serves its residual at half over its own prior: an RL export of it
+    keeps both (and the flow mean RL optimised), or the tracker would fly another policy."""
+    from cosfly_policy.models.cosfly_vla.checkpoint import read_checkpoint_config
+    from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
+
+    factory = VLAFactory()
+    actor = factory.build_actor()
+    shipped = actor.model.metadata
+    factory.export(actor, tmp_path / "model", {"stage": "rl", "version": 3})
+    meta = read_checkpoint_config(tmp_path / "model")[1]["metadata"]
+    assert meta["stage"] == "rl" and meta["version"] == 3 and meta["flow_source"] == "mean"
+    assert meta["flow_steps"] == actor.flow_steps
+    assert meta["residual_scale"] == shipped["residual_scale"] == 0.5
+    assert meta["prior_config"] == shipped["prior_config"]
+    served = CosFlyVLAPolicy(tmp_path / "model")
+    assert served.residual_scale == 0.5 and served.prior.config == actor.policy.prior.config

@@ -230,6 +230,12 @@ def test_prior_collections_are_all_flown_by_the_prior_then_one_fit_learns_them_a
     assert fit.cache.split(",") == [c["out"] for c in collects] and fit.steps == 4000
     assert Path(fit.init) == steps[2].output and fit.serve_residual_scale == 1.0
     assert steps[-1].output == tmp_path / "ship" / "default"
+    assert fit.seed == 0  # the expert-fit's default; --fit-seed reaches the fit alone
+    seeded = ship_steps(tmp_path / "ship", tmp_path / "data", fit_kind="expert",
+                        direct_pool=10, expert_steps=4000, serve_scale=1.0,
+                        prior_collections=wanted, fit_seed=1)  # fmt: skip
+    assert expert_parser().parse_args(list(seeded[-1].argv[1:])).seed == 1
+    assert [s.argv for s in seeded[:-1]] == [s.argv for s in steps[:-1]]
     with pytest.raises(ValueError, match="one kind"):
         ship_steps(tmp_path / "s", tmp_path / "d", fit_kind="expert", collections=2,
                    prior_collections=wanted)  # fmt: skip
@@ -241,6 +247,8 @@ def test_prior_collections_are_all_flown_by_the_prior_then_one_fit_learns_them_a
          "train:96"],  # another count: the blocks would overlap
         ["--fit-kind", "expert", "--prior-collection", "train-random:100",
          "--prior-collection", "train-random:100"],  # 200 of its 144 episodes
+        ["--fit-seed", "1"],  # the full fit kind has no expert-fit to seed
+        ["--fit-kind", "expert", "--fit-seed", "-1"],
     ):  # fmt: skip
         with pytest.raises(SystemExit) as stop:
             main(["--out", str(tmp_path / "ship"), *flags, "--dry-run"])

@@ -52,6 +52,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gate-draws", type=int, default=None,
                    help="cosfly-vla: chunks drawn for the confidence gate (default: the "
                    "checkpoint's, else 8)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=None,
+                   help="cosfly-vla: seed of the flow noise, restarted at every episode, so "
+                   "--flow-source noise draws another chunk sequence per seed (default: "
+                   "the policy's, 0)")  # fmt: skip
     p.add_argument("--history", default="truth", choices=("truth", "predicted"))
     p.add_argument("--no-render", action="store_true",
                    help="skip the camera (only for policies that never read pixels)")  # fmt: skip
@@ -124,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     shadow_teacher = args.teacher or "expert"  # who flies a --shadow run
     policy = make(args.policy, args.checkpoint, args.pursuit, args.residual_scale, args.flow_steps,
                   args.flow_source, args.residual_axes, args.confidence_gate,
-                  args.gate_draws)  # fmt: skip
+                  args.gate_draws, args.seed)  # fmt: skip
     runs, shadow = [], []
     t0 = time.monotonic()
     try:
@@ -209,6 +213,7 @@ def make(
     residual_axes=None,
     confidence_gate=None,
     gate_draws=None,
+    seed=None,
 ):
     """The policy to fly; ``pursuit`` overrides fields of the pursuit policy's config, or
     of a learned policy's action prior (over its checkpoint's ``prior_config``)."""
@@ -232,7 +237,8 @@ def make(
             raise SystemExit(f"--flow-steps: policy {name} has no flow expert")
         kw["flow_steps"] = flow_steps
     for flag, key, value in (("--confidence-gate", "confidence_gate", confidence_gate),
-                             ("--gate-draws", "gate_draws", gate_draws)):  # fmt: skip
+                             ("--gate-draws", "gate_draws", gate_draws),
+                             ("--seed", "seed", seed)):  # fmt: skip
         if value is not None:
             if name != "cosfly-vla":
                 raise SystemExit(f"{flag}: policy {name} has no flow expert")

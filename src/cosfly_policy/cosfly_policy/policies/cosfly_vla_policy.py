@@ -200,7 +200,9 @@ class CosFlyVLAPolicy:
         if self.prior is not None:
             self.prior.reset()
 
-    def _scale(self) -> float | torch.Tensor:
+    def residual_gain(self) -> float | torch.Tensor:
+        """What the served chunk multiplies the model's normalised answer by: 1 without a
+        prior, else ``residual_scale`` times the per-axis ``residual_axes`` (4,)."""
         if self.config.processing.prior == "none":
             return 1.0
         return self.residual_scale * self.residual_axes.to(self.device)
@@ -238,7 +240,7 @@ class CosFlyVLAPolicy:
             box=(out.box[0].cpu().numpy() * BOX_GRID).astype(np.float32),
             visibility=float(out.visibility[0]),
             chunk=chunk_to_wire(
-                chunk * self._scale(),
+                chunk * self.residual_gain(),
                 window.poses[-1],
                 self.config.processing,
                 prior,

@@ -9,7 +9,9 @@ An ``RLActor`` splits a decision in two:
   expert integrated by Euler from x0 = 0, the mean of its N(0, I) source, so the chunk is a
   deterministic function of the state. Only ``trainable()`` gets gradients.
 
-Rollouts store ``cond``, so the update never reruns the frozen backbone.
+Rollouts store ``cond``, so the update never reruns the frozen backbone. With the action
+expert's direct path (``direct_pool`` > 0) ``cond`` is the span flattened with the
+decision's direct features after it, (M_a * D + F,), split again by ``mean``.
 ``load_trainable(state, version)`` is the hot reload: the serving policy takes the new
 action-expert weights and the version counter every rollout is stamped with.
 """
@@ -32,10 +34,12 @@ from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
 @dataclass
 class Observed:
     """cond: (...) float32 condition of one state (no batch dim); box: (4,) 0-1000 grid
-    predicted box of the current frame, or None for actors without a box head."""
+    predicted box of the current frame, or None for actors without a box head; prior:
+    (H_a, 4) the decision's action-prior chunk (wire units), or None without a prior."""
 
     cond: torch.Tensor
     box: np.ndarray | None = None
+    prior: np.ndarray | None = None
 
 
 class RLActor(Protocol):
@@ -75,11 +79,11 @@ class VLAActor:
     Freezes every parameter except the action expert's."""
 
     def __init__(self, policy: CosFlyVLAPolicy, flow_steps: int | None = None) -> None:
-        if policy.model.config.action_expert.direct_pool > 0:
-            # the rollout buffer stores the z_act span as the condition; the direct
-            # features would have to travel with it
-            raise ValueError("RL over an action expert with direct features (direct_pool > 0) "
-                             "is not supported yet")  # fmt: skip
+        # the actions are flown as served: the model's answer times the residual's gain
+        self.gain = torch.as_tensor(policy.residual_gain(), dtype=torch.float32).cpu()
+        if not bool((self.gain > 0).all()):
+            raise ValueError(f"RL: the policy serves its residual at {self.gain.tolist()}; "
+                             "every axis needs a gain above 0 to be trained")  # fmt: skip
         self.policy = policy
         self.model = policy.model
         self.flow_steps = flow_steps or policy.flow_steps
@@ -102,12 +106,22 @@ class VLAActor:
         binputs = self.model.backbone_inputs(inputs)
         z, _ = self.model.encode(binputs)
         box = self.model.answer_heads(z, binputs)[0][0].cpu().numpy() * BOX_GRID
-        return Observed(cond=z["act"][0].detach().float().cpu(), box=box.astype(np.float32))
+        cond = z["act"][0].detach().float().cpu()
+        direct = self.model.direct_inputs(binputs)
+        if direct is not None:
+            cond = torch.cat([cond.flatten(), direct[0].detach().float().cpu()])
+        prior = None if self._prior is None else np.asarray(self._prior.chunk, np.float64)
+        return Observed(cond=cond, box=box.astype(np.float32), prior=prior)
 
     def mean(self, cond: torch.Tensor) -> torch.Tensor:
         expert = self.model.action_expert
         cond = cond.to(self.model.device)
-        condition = expert.condition(cond)
+        direct = None
+        if expert.direct is not None:  # (B, M_a * D + F): the span, then the direct features
+            width = cond.shape[1] - expert.direct[0].in_features
+            cond, direct = cond[:, :width], cond[:, width:]
+            cond = cond.reshape(cond.shape[0], -1, expert.pool_proj.in_features)
+        condition = expert.condition(cond, direct)
         x0 = torch.zeros(
             (cond.shape[0], expert.cfg.horizon, expert.cfg.action_dim),
             dtype=cond.dtype,
@@ -118,6 +132,7 @@ class VLAActor:
     def to_wire(self, chunk: torch.Tensor) -> np.ndarray:
         from cosfly_policy.models.cosfly_vla.processing import chunk_to_wire
 
+        chunk = chunk * self.gain.to(chunk.device)
         if self._pose is None:
             return self.model.normaliser.to_wire(chunk)
         cfg = self.model.config.processing
@@ -127,9 +142,11 @@ class VLAActor:
         from cosfly_policy.models.cosfly_vla.processing import chunk_to_model
 
         if self._pose is None:
-            return self.model.normaliser.to_model(chunk)
-        cfg = self.model.config.processing
-        return chunk_to_model(chunk, self._pose, cfg, self._prior, self.model.normaliser)
+            model = self.model.normaliser.to_model(chunk)
+        else:
+            cfg = self.model.config.processing
+            model = chunk_to_model(chunk, self._pose, cfg, self._prior, self.model.normaliser)
+        return model / self.gain.to(model.device)
 
     def trainable(self) -> nn.Module:
         return self.model.action_expert

@@ -105,7 +105,8 @@ def build_run(cfg: RLConfig, progress: bool = True):
         factory = VLAFactory(
             checkpoint=cfg.init_checkpoint, config=config, seed=cfg.seed,
             flow_steps=cfg.flow_steps, render=cfg.render, planned_frames=cfg.planned_frames,
-            reward=cfg.reward(),
+            reward=cfg.reward(), view=cfg.view, anchor=cfg.anchor,
+            anchor_overrides=cfg.anchor_overrides,
         )  # fmt: skip
     pool = make_pool(factory, cfg.ray, cfg.workers, cfg.ray_num_cpus, cfg.worker_cpus, progress)
     return factory, specs, pool

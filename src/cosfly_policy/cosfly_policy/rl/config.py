@@ -21,6 +21,12 @@ class RLConfig:
     split: str = "rl-train"  # EpisodeSpec.suite to draw start conditions from; "" = all
     planned_frames: int = 0  # shorten episodes (0 = as in the suite)
     render: bool = True
+    view: str = ""  # "WxH" (160x90, 320x180): render only what the model consumes; "" 640x360
+    # --- the anchor: "expert" (the privileged expert's chunk) or "correction" (the
+    # correction teacher over the policy's own prior, the labeller its residual learnt;
+    # anchor_overrides: ';'-separated CorrectionConfig FIELD=VALUE, e.g. keep_prior_path=true)
+    anchor: str = "expert"
+    anchor_overrides: str = ""
     # --- EG-FPO
     iterations: int = 20
     groups_per_iteration: int = 4  # start conditions per iteration
@@ -66,8 +72,26 @@ class RLConfig:
             raise ValueError(f"sigma must be > 0, got {self.sigma}")
         if not 0 < self.clip < 1:
             raise ValueError(f"clip must be in (0, 1), got {self.clip}")
+        if self.anchor not in ("expert", "correction"):
+            raise ValueError(f"anchor: expected 'expert' or 'correction', got {self.anchor!r}")
+        if self.anchor_overrides:
+            if self.anchor != "correction":
+                raise ValueError("anchor_overrides: settings of the correction anchor")
+            correction_config(self.anchor_overrides)  # a ValueError names the bad field
+        if self.view:
+            from cosfly_policy.runner import parse_view
+
+            parse_view(self.view)  # a ValueError names the bad view
         if 0 < self.dual_clip <= 1:
             raise ValueError(f"dual_clip must be > 1 (or 0 for off), got {self.dual_clip}")
+
+
+def correction_config(overrides: str):
+    """The correction anchor's CorrectionConfig (cosfly_sim/correction.py) from
+    ``anchor_overrides``: ';'-separated FIELD=VALUE items."""
+    from cosfly_sim.correction import CorrectionConfig
+
+    return CorrectionConfig().with_overrides([i.strip() for i in overrides.split(";") if i.strip()])
 
 
 # Fields that may change between a run and its resumption without changing its meaning.

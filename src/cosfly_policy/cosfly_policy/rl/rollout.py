@@ -4,7 +4,8 @@ On-policy member m of group g samples a ~ N(mu_theta(s), diag(sigma^2)) around t
 deterministic flow mean in the normalised action space at every decision, with a torch
 generator seeded from (seed, iteration, group, member) alone, so a rollout is the same
 wherever it runs (in-process or on any Ray worker). The expert anchor replays the
-simulator's privileged expert chunks from the states it reaches; its log-probabilities
+simulator's privileged expert chunks from the states it reaches (the correction anchor:
+the correction teacher's chunk over the policy's own prior there); its log-probabilities
 under the current policy are computed at update time (trainer.py), since it was not
 sampled from any policy version.
 
@@ -23,6 +24,7 @@ from typing import Any, Protocol
 
 import numpy as np
 import torch
+from cosfly_sim.limits import ACTION_HORIZON
 
 from cosfly_policy.interface import Window
 from cosfly_policy.rl.actor import RLActor
@@ -109,8 +111,9 @@ class RolloutEnv(Protocol):
     def step(self, chunk: np.ndarray, box: np.ndarray | None) -> EnvStep:
         """chunk: (H_a, A) wire-unit chunk; box: the predicted current box (or None)."""
 
-    def expert_chunk(self) -> np.ndarray:
-        """(H_a, A) privileged expert chunk from the current state, wire units."""
+    def expert_chunk(self, prior: np.ndarray | None = None) -> np.ndarray:
+        """(H_a, A) the anchor's chunk from the current state, wire units (the privileged
+        expert's; or the correction of ``prior``, the policy's action prior)."""
 
 
 def run_rollout(env: RolloutEnv, actor: RLActor, task: RolloutTask) -> Trajectory:
@@ -126,7 +129,8 @@ def run_rollout(env: RolloutEnv, actor: RLActor, task: RolloutTask) -> Trajector
         with torch.no_grad():
             mu = actor.mean(seen.cond.unsqueeze(0))  # (1, H_a, A)
         if task.expert:
-            action = actor.to_model(env.expert_chunk()).to(mu.dtype).reshape(mu.shape[1:])
+            anchor = env.expert_chunk(seen.prior)
+            action = actor.to_model(anchor).to(mu.dtype).reshape(mu.shape[1:])
             logp = float("nan")
         else:
             noise = torch.randn(mu.shape, generator=gen, dtype=mu.dtype)
@@ -169,6 +173,10 @@ class SimRolloutEnv:
     driven one decision at a time, with each step scored by ``egfpo.step_reward``.
 
     planned_frames: overrides the spec's episode length (short RL episodes), or None.
+    view: (W, H) renders only what the model consumes (runner.py), or None for 640x360.
+    anchor: "expert" (the privileged expert's chunk) or "correction" (the correction
+    teacher's, ``correction`` its CorrectionConfig, over the policy's prior chunk; a hold
+    where the policy has no prior).
     """
 
     def __init__(
@@ -177,12 +185,19 @@ class SimRolloutEnv:
         render: bool = True,
         planned_frames: int | None = None,
         seed_offset: int = 0,
+        view: tuple[int, int] | None = None,
+        anchor: str = "expert",
+        correction=None,
     ) -> None:
         from cosfly_policy.runner import ClosedLoopRunner
 
+        if anchor not in ("expert", "correction"):
+            raise ValueError(f"anchor: expected 'expert' or 'correction', got {anchor!r}")
         self.reward_cfg = reward or RewardConfig()
         self.planned_frames = planned_frames
-        self.loop = ClosedLoopRunner(render=render, seed_offset=seed_offset)
+        self.anchor = anchor
+        self.loop = ClosedLoopRunner(render=render, seed_offset=seed_offset, view=view,
+                                     correction=correction)  # fmt: skip
         self.env = self.loop.env
 
     @property
@@ -207,8 +222,11 @@ class SimRolloutEnv:
         self.last_distance = self.frames[-1].truth.distance
         return window
 
-    def expert_chunk(self) -> np.ndarray:
-        return self.env.expert_chunk()
+    def expert_chunk(self, prior: np.ndarray | None = None) -> np.ndarray:
+        if self.anchor == "expert":
+            return self.env.expert_chunk()
+        base = np.zeros((ACTION_HORIZON, 4)) if prior is None else np.asarray(prior, np.float64)
+        return self.env.corrected_chunk(base)
 
     def step(self, chunk: np.ndarray, box: np.ndarray | None) -> EnvStep:
         truth_box = self.frames[-1].truth.bbox  # the frame the box was predicted for

@@ -71,7 +71,7 @@ class ToyEnv:
         d = self.dims
         return np.tanh(self.w @ self.state).reshape(d.horizon, d.action).astype(np.float32)
 
-    def expert_chunk(self) -> np.ndarray:
+    def expert_chunk(self, prior: np.ndarray | None = None) -> np.ndarray:
         return self.best_chunk()
 
     def step(self, chunk: np.ndarray, box: np.ndarray | None) -> EnvStep:

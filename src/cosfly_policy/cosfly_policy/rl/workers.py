@@ -73,11 +73,18 @@ class VLAFactory:
     render: bool = True
     planned_frames: int = 0
     reward: RewardConfig = field(default_factory=RewardConfig)
+    view: str = ""  # "WxH": render only what the model consumes (runner.py)
+    anchor: str = "expert"  # or "correction" (RLConfig.anchor)
+    anchor_overrides: str = ""  # the correction anchor's settings (RLConfig)
 
     def build_env(self):
+        from cosfly_policy.rl.config import correction_config
         from cosfly_policy.rl.rollout import SimRolloutEnv
+        from cosfly_policy.runner import parse_view
 
-        return SimRolloutEnv(self.reward, self.render, self.planned_frames or None)
+        return SimRolloutEnv(self.reward, self.render, self.planned_frames or None,
+                             view=parse_view(self.view), anchor=self.anchor,
+                             correction=correction_config(self.anchor_overrides))  # fmt: skip
 
     def build_actor(self):
         from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
@@ -92,10 +99,13 @@ class VLAFactory:
 
     def export(self, actor, path, metadata: dict) -> None:
         """A full cosfly-vla checkpoint (checkpoint.py) of the actor's current weights,
-        marked to be served from the flow mean, the action RL optimised."""
+        marked to be served as RL flew it: from the flow mean, with its Euler steps, and
+        with the init's own serving metadata (its prior, its residual gain) kept."""
         from cosfly_policy.models.cosfly_vla.checkpoint import save_checkpoint
 
-        save_checkpoint(actor.model, path, {**metadata, "flow_source": "mean"})
+        served = {**actor.model.metadata, **metadata, "flow_source": "mean",
+                  "flow_steps": int(actor.flow_steps)}  # fmt: skip
+        save_checkpoint(actor.model, path, served)
 
 
 class RolloutWorker:

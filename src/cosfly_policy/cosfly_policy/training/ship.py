@@ -100,6 +100,7 @@ def ship_steps(
     collection_episodes: int = 192,
     serve_scale: float = 0.5,
     prior_collections: tuple[tuple[str, int], ...] = (),
+    fit_seed: int = 0,
 ) -> list[Step]:
     """The chain under run folder ``out``; each step starts from the previous one's output.
 
@@ -119,7 +120,8 @@ def ship_steps(
     far (``collection_steps``). ``serve_scale``: the residual scale the product is served
     at (its metadata), and the one the later collections fly their fit at.
     ``prior_collections`` ((suites, episodes), ...) instead: every collection flown by the
-    v6 export's prior, then one expert-fit on all of them (``prior_collection_steps``)."""
+    v6 export's prior, then one expert-fit on all of them (``prior_collection_steps``).
+    ``fit_seed``: the expert-fits' seed (batches, flow noise, held-out draw)."""
     if fit_kind not in FIT_KINDS:
         raise ValueError(f"fit kind: one of {FIT_KINDS}, got {fit_kind!r}")
     if (collections or prior_collections) and fit_kind != "expert":
@@ -166,12 +168,12 @@ def ship_steps(
     if prior_collections:
         return common + prior_collection_steps(
             out, v6, learned + teacher, workers, prior_collections, direct_pool, expert_steps,
-            serve_scale,
+            serve_scale, fit_seed,
         )  # fmt: skip
     if collections:
         return common + collection_steps(
             out, v6, learned + teacher, suite, workers, collections, collection_episodes,
-            direct_pool, expert_steps, serve_scale,
+            direct_pool, expert_steps, serve_scale, fit_seed,
         )  # fmt: skip
     steps = [
         *common,
@@ -222,7 +224,7 @@ def ship_steps(
                 _argv(
                     "expert-fit --init {init} --cache {cache} --direct-pool {pool} "
                     "--steps {steps} --encoded {encoded} --out {default} "
-                    "--serve-residual-scale {scale}",
+                    "--serve-residual-scale {scale}" + _seed_flag(fit_seed),
                     scale=serve_scale,
                     init=last_round / "checkpoint",
                     cache=cache,
@@ -256,6 +258,11 @@ def ship_steps(
     return steps
 
 
+def _seed_flag(seed: int) -> str:
+    """The expert-fit's ``--seed`` flag; none at the default, so older commands stay."""
+    return f" --seed {int(seed)}" if seed else ""
+
+
 def _collect_step(
     run: Path, init: Path, labels: str, suite: str, offset: int, episodes: int, beta: float,
     workers: int, carried: str = "",
@@ -285,7 +292,7 @@ def _collect_step(
 
 def _expert_fit_step(
     name: str, init: Path, caches: list[str], fit: Path, encoded: Path, direct_pool: int,
-    expert_steps: int, serve_scale: float,
+    expert_steps: int, serve_scale: float, seed: int = 0,
 ) -> Step:  # fmt: skip
     """``expert-fit`` on ``caches``: the action expert alone, the backbone frozen."""
     return Step(
@@ -295,7 +302,7 @@ def _expert_fit_step(
         _argv(
             "expert-fit --init {init} --cache {cache} --direct-pool {pool} "
             "--steps {steps} --encoded {encoded} --out {fit} "
-            "--serve-residual-scale {scale}",
+            "--serve-residual-scale {scale}" + _seed_flag(seed),
             scale=serve_scale,
             init=init,
             cache=",".join(caches),
@@ -318,6 +325,7 @@ def prior_collection_steps(
     direct_pool: int,
     expert_steps: int,
     serve_scale: float,
+    fit_seed: int = 0,
 ) -> list[Step]:
     """Collections that are all flown by the v6 export's prior alone (``init``, the teacher
     mixed in at 0.5), then one expert-fit on every one of them from collection 0's
@@ -340,6 +348,7 @@ def prior_collection_steps(
             direct_pool,
             expert_steps,
             serve_scale,
+            fit_seed,
         )  # fmt: skip
     )
     return steps
@@ -364,6 +373,7 @@ def collection_steps(
     direct_pool: int,
     expert_steps: int,
     serve_scale: float,
+    fit_seed: int = 0,
 ) -> list[Step]:
     """The expert chain after v6 (model card v22): collection k flies ``episodes`` new
     episodes of ``suite`` (``dagger --round-offset k --steps-per-round 0``: fly and cache,
@@ -396,6 +406,7 @@ def collection_steps(
                 direct_pool,
                 expert_steps,
                 serve_scale,
+                fit_seed,
             )  # fmt: skip
         )
         fly = fit
@@ -488,6 +499,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--serve-residual-scale", type=float, default=0.5,
                    help="the residual scale the product is served at (its metadata; the "
                    "later collections also fly at it; default: %(default)s)")  # fmt: skip
+    p.add_argument("--fit-seed", type=int, default=0,
+                   help="with --fit-kind expert: the expert-fits' seed (their batches, flow "
+                   "noise and held-out draw; default: %(default)s)")  # fmt: skip
     p.add_argument("--export", help="copy the final checkpoint here (e.g. checkpoints/default)")
     p.add_argument("--dry-run", action="store_true", help="print the steps still to run and exit")
     return p
@@ -524,8 +538,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--fit-set and --round-steps: a prior-collection chain has no rounds")
     if args.direct_pool < 0:
         parser.error("--direct-pool must be 0 (off) or a px block size")
-    if args.fit_kind != "expert" and (args.direct_pool or args.expert_steps != 3000):
-        parser.error("--direct-pool and --expert-steps belong to --fit-kind expert")
+    if args.fit_kind != "expert" and (args.direct_pool or args.expert_steps != 3000
+                                      or args.fit_seed):  # fmt: skip
+        parser.error("--direct-pool, --expert-steps and --fit-seed belong to --fit-kind expert")
+    if args.fit_seed < 0:
+        parser.error("--fit-seed must be 0 or more")
     fit_teacher, prior = tuple(args.fit_set), tuple(args.prior_set)
     round_teacher = tuple(args.round_teacher_set)
     if args.v6_view or fit_teacher or prior or round_teacher or args.suite != ROUNDS_SUITES:
@@ -593,6 +610,7 @@ def main(argv: list[str] | None = None) -> int:
         args.collection_episodes,
         args.serve_residual_scale,
         prior_collections,
+        args.fit_seed,
     )
     if args.dry_run:
         for step in steps:
