@@ -111,3 +111,24 @@ def ros_node(request: pytest.FixtureRequest):
     executor.shutdown()
     node.destroy_node()
     rclpy.shutdown(context=context)
+
+
+@pytest.fixture
+def grey_window() -> Callable:
+    """A factory of 5-frame windows of noisy grey frames (the newest ``brighten`` levels
+    brighter), the UAV flying forward at 20 m, the target's box in the image centre."""
+    import numpy as np
+    from cosfly_policy.interface import Window
+    from cosfly_sim.limits import HISTORY_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
+
+    def make(brighten: int = 0) -> Window:
+        rng = np.random.default_rng(0)
+        k = HISTORY_FRAMES
+        frames = rng.integers(60, 120, (k, IMAGE_HEIGHT, IMAGE_WIDTH, 3)).astype(np.int64)
+        frames[-1] += brighten
+        poses = np.stack([np.arange(k) * 0.8, np.zeros(k), np.full(k, 20.0), np.zeros(k)], 1)
+        boxes = np.tile([480.0, 450.0, 520.0, 550.0], (k - 1, 1))
+        return Window(frames.astype(np.uint8), "Follow the pedestrian.", poses, boxes,
+                      np.ones(k - 1, bool), step=0, stamp=0.0)  # fmt: skip
+
+    return make

@@ -14,21 +14,6 @@ import pytest
 FRAMES = 20  # 3 executed decision steps
 
 
-def grey_window():
-    """A 5-frame window of noisy grey frames, the UAV flying forward at 20 m, the target's
-    box fixed in the image centre."""
-    from cosfly_policy.interface import Window
-    from cosfly_sim.limits import HISTORY_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
-
-    rng = np.random.default_rng(0)
-    k = HISTORY_FRAMES
-    frames = rng.integers(60, 120, (k, IMAGE_HEIGHT, IMAGE_WIDTH, 3), dtype=np.uint8)
-    poses = np.stack([np.arange(k) * 0.8, np.zeros(k), np.full(k, 20.0), np.zeros(k)], 1)
-    boxes = np.tile([480.0, 450.0, 520.0, 550.0], (k - 1, 1))
-    return Window(frames, "Follow the pedestrian.", poses, boxes, np.ones(k - 1, bool),
-                  step=0, stamp=0.0)  # fmt: skip
-
-
 @pytest.fixture(scope="module")
 def short_suite(tmp_path_factory):
     from cosfly_sim.env import TrackingEnv
@@ -130,7 +115,7 @@ def test_the_cli_scores_selects_and_shadows(short_suite, tmp_path, capsys):
         main(["--suite", str(suite_path), "--policy", "pursuit", "--pursuit", "nope=1"])
 
 
-def test_pursuit_overrides_reach_a_learned_policys_prior():
+def test_pursuit_overrides_reach_a_learned_policys_prior(grey_window):
     from cosfly_policy.closedloop_cli import make
     from cosfly_policy.policies.pursuit import PursuitConfig
 

@@ -7,27 +7,12 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from cosfly_policy.interface import Window
 from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
 from cosfly_policy.models.cosfly_vla.processing import process_window
 from cosfly_policy.policies.cosfly_vla_policy import CosFlyVLAPolicy
 from cosfly_policy.rl.actor import VLAActor
-from cosfly_sim.limits import HISTORY_FRAMES, IMAGE_HEIGHT, IMAGE_WIDTH
 
 torch.set_num_threads(1)
-
-
-def grey_window(brighten: int = 0) -> Window:
-    """Noisy grey frames (the newest ``brighten`` levels brighter), the UAV flying forward
-    at 20 m, the target's box in the image centre."""
-    rng = np.random.default_rng(0)
-    k = HISTORY_FRAMES
-    frames = rng.integers(60, 120, (k, IMAGE_HEIGHT, IMAGE_WIDTH, 3)).astype(np.int64)
-    frames[-1] += brighten
-    poses = np.stack([np.arange(k) * 0.8, np.zeros(k), np.full(k, 20.0), np.zeros(k)], 1)
-    boxes = np.tile([480.0, 450.0, 520.0, 550.0], (k - 1, 1))
-    return Window(frames.astype(np.uint8), "Follow the pedestrian.", poses, boxes,
-                  np.ones(k - 1, bool), step=0, stamp=0.0)  # fmt: skip
 
 
 def direct_policy() -> CosFlyVLAPolicy:
@@ -44,7 +29,9 @@ def direct_policy() -> CosFlyVLAPolicy:
     return policy
 
 
-def test_the_condition_carries_the_direct_features_and_the_mean_is_the_served_chunk():
+def test_the_condition_carries_the_direct_features_and_the_mean_is_the_served_chunk(
+    grey_window,
+):
     policy = direct_policy()
     model = policy.model
     actor = VLAActor(policy, flow_steps=1)

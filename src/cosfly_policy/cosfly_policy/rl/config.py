@@ -72,8 +72,10 @@ class RLConfig:
             raise ValueError(f"sigma must be > 0, got {self.sigma}")
         if not 0 < self.clip < 1:
             raise ValueError(f"clip must be in (0, 1), got {self.clip}")
-        if self.anchor not in ("expert", "correction"):
-            raise ValueError(f"anchor: expected 'expert' or 'correction', got {self.anchor!r}")
+        from cosfly_policy.rl.rollout import ANCHORS
+
+        if self.anchor not in ANCHORS:
+            raise ValueError(f"anchor: expected one of {ANCHORS}, got {self.anchor!r}")
         if self.anchor_overrides:
             if self.anchor != "correction":
                 raise ValueError("anchor_overrides: settings of the correction anchor")

@@ -30,6 +30,8 @@ from cosfly_policy.interface import Window
 from cosfly_policy.rl.actor import RLActor
 from cosfly_policy.rl.egfpo import RewardConfig, box_iou, gaussian_log_prob, step_reward
 
+ANCHORS = ("expert", "correction")  # who flies a group's anchor trajectory (SimRolloutEnv)
+
 
 def rollout_seed(seed: int, iteration: int, group: int, member: int) -> int:
     """A 31-bit seed that depends on (seed, iteration, group, member) only."""
@@ -191,8 +193,8 @@ class SimRolloutEnv:
     ) -> None:
         from cosfly_policy.runner import ClosedLoopRunner
 
-        if anchor not in ("expert", "correction"):
-            raise ValueError(f"anchor: expected 'expert' or 'correction', got {anchor!r}")
+        if anchor not in ANCHORS:
+            raise ValueError(f"anchor: expected one of {ANCHORS}, got {anchor!r}")
         self.reward_cfg = reward or RewardConfig()
         self.planned_frames = planned_frames
         self.anchor = anchor
