@@ -160,3 +160,27 @@ def test_the_export_is_served_as_rl_flew_it(tmp_path):
     assert meta["prior_config"] == shipped["prior_config"]
     served = CosFlyVLAPolicy(tmp_path / "model")
     assert served.residual_scale == 0.5 and served.prior.config == actor.policy.prior.config
+
+
+def test_at_lr_zero_the_first_update_has_ratio_one_and_zero_kl(spec, tmp_path):
+    """Issue 13's first-update check on real rollouts: the old log-probs come from the same
+    forward pass the update makes, so nothing but a weight change can move the ratio."""
+    factory = VLAFactory(checkpoint="random", config=CosFlyVLAConfig.tiny().to_dict(), seed=0)
+    cfg = RLConfig(out_dir=str(tmp_path), resume=False, iterations=1, groups_per_iteration=1,
+                   k=2, lr=0.0, sigma=0.1, epochs=3, minibatch=2, kl_limit=1e-9)  # fmt: skip
+    pool = InProcessPool(factory)
+    t = EGFPOTrainer(cfg, factory, [spec], pool, progress=False)
+    pool.broadcast(trainable_state(t.actor), t.version)
+    trajs = pool.collect(t.tasks(0)).trajectories
+    stats = t.update(trajs)
+    # 6 steps in 3 minibatches of 2, 3 epochs, never stopped by a KL limit of 1e-9
+    assert stats.gradient_steps == 9 and not stats.early_stop
+    assert stats.approx_kl == 0.0 and stats.clip_fraction == 0.0
+    # and the log-probs the workers sampled with are the update's, to float precision
+    online = [tr for tr in trajs if not tr.expert]
+    with torch.no_grad():
+        for tr in online:
+            mu = t.actor.mean(torch.from_numpy(tr.cond))
+            z = (torch.from_numpy(tr.actions) - mu) / cfg.sigma
+            again = (-0.5 * z * z - np.log(cfg.sigma) - 0.5 * np.log(2 * np.pi)).sum((1, 2))
+            assert np.allclose(again.numpy(), tr.logp_old, rtol=1e-5, atol=1e-3)

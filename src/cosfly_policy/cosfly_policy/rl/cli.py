@@ -95,8 +95,13 @@ def build_run(cfg: RLConfig, progress: bool = True):
                 "set suite=PATH to a suite JSON file"
             ) from exc
         specs = suite.split(cfg.split) if cfg.split else list(suite.episodes)
+        if cfg.grades():
+            specs = [s for s in specs if s.difficulty in cfg.grades()]
         if not specs:
-            raise ValueError(f"suite {cfg.suite!r} has no episodes in split {cfg.split!r}")
+            raise ValueError(
+                f"suite {cfg.suite!r} has no episodes in split {cfg.split!r}"
+                + (f" of difficulty {cfg.difficulty}" if cfg.grades() else "")
+            )
         config = None
         if cfg.init_checkpoint == "random":
             config = (

@@ -19,6 +19,11 @@ class RLConfig:
     # --- episodes
     suite: str = "rl"  # shipped suite name or a suite JSON path
     split: str = "rl-train"  # EpisodeSpec.suite to draw start conditions from; "" = all
+    difficulty: str = ""  # ','-separated grades to keep (e.g. "Medium,Hard"); "" = all
+    # --- failure mining (mining.py): the share of each iteration's groups drawn in
+    # proportion to failure scores, seeded from a cosfly-closedloop --json result file
+    mining: float = 0.0
+    mining_init: str = ""
     planned_frames: int = 0  # shorten episodes (0 = as in the suite)
     render: bool = True
     view: str = ""  # "WxH" (160x90, 320x180): render only what the model consumes; "" 640x360
@@ -32,6 +37,7 @@ class RLConfig:
     groups_per_iteration: int = 4  # start conditions per iteration
     k: int = 4  # online trajectories per group (plus one expert anchor)
     sigma: float = 0.1  # std of the Gaussian proxy, normalised action units
+    scored_rows: int = 0  # chunk rows in the proxy's log-prob: 0 all, 1 the executed delta
     lr: float = 1e-5
     epochs: int = 2
     minibatch: int = 64  # steps per gradient step
@@ -63,6 +69,9 @@ class RLConfig:
             self.success_bonus,
         )  # fmt: skip
 
+    def grades(self) -> list[str]:
+        return [g.strip() for g in self.difficulty.split(",") if g.strip()]
+
     def validate(self) -> None:
         if self.env not in ("sim", "toy"):
             raise ValueError(f"env: expected 'sim' or 'toy', got {self.env!r}")
@@ -80,6 +89,15 @@ class RLConfig:
             if self.anchor != "correction":
                 raise ValueError("anchor_overrides: settings of the correction anchor")
             correction_config(self.anchor_overrides)  # a ValueError names the bad field
+        if self.scored_rows < 0:
+            raise ValueError(
+                f"scored_rows must be >= 0 (0: the whole chunk), got {self.scored_rows}"
+            )
+        if not 0.0 <= self.mining <= 1.0:
+            raise ValueError(f"mining must be in [0, 1], got {self.mining}")
+        bad = set(self.grades()) - {"Easy", "Medium", "Hard"}
+        if bad:
+            raise ValueError(f"difficulty: unknown grades {sorted(bad)}; use Easy, Medium, Hard")
         if self.view:
             from cosfly_policy.runner import parse_view
 

@@ -115,12 +115,19 @@ def broadcast_advantages(advantages: torch.Tensor, lengths: list[int]) -> torch.
 
 
 def gaussian_log_prob(
-    action: torch.Tensor, mean: torch.Tensor, sigma: float | torch.Tensor
+    action: torch.Tensor, mean: torch.Tensor, sigma: float | torch.Tensor, rows: int = 0
 ) -> torch.Tensor:
-    """log N(action; mean, diag(sigma^2)) summed over the chunk.
+    """log N(action; mean, diag(sigma^2)) summed over the chunk's first ``rows`` rows
+    (0: the whole chunk).
 
     action, mean: (B, H_a, A) normalised chunks; sigma: a scalar or broadcastable to them.
-    Returns (B,). Equals ``Normal(mean, sigma).log_prob(action).sum((1, 2))``."""
+    Returns (B,). Equals ``Normal(mean, sigma).log_prob(action)[:, :rows].sum((1, 2))``.
+    The receding-horizon controller flies only row 0, so with ``rows=1`` the ratio and the
+    KL see the noise that reached the world and none of the 7 rows that never did."""
+    if rows:
+        action, mean = action[:, :rows], mean[:, :rows]
+        if isinstance(sigma, torch.Tensor) and sigma.dim() == 3 and sigma.shape[1] > 1:
+            sigma = sigma[:, :rows]
     sigma = torch.as_tensor(sigma, dtype=mean.dtype, device=mean.device)
     z = (action - mean) / sigma
     per_dim = -0.5 * z * z - torch.log(sigma) - LOG_SQRT_2PI

@@ -51,6 +51,7 @@ class RolloutTask:
     seed: int
     sigma: float
     max_steps: int | None = None
+    scored_rows: int = 0  # chunk rows the log-prob sums over (gaussian_log_prob); 0 = all
 
     @property
     def key(self) -> tuple[int, int, int]:
@@ -137,7 +138,7 @@ def run_rollout(env: RolloutEnv, actor: RLActor, task: RolloutTask) -> Trajector
         else:
             noise = torch.randn(mu.shape, generator=gen, dtype=mu.dtype)
             sample = mu + task.sigma * noise
-            logp = float(gaussian_log_prob(sample, mu, task.sigma)[0])
+            logp = float(gaussian_log_prob(sample, mu, task.sigma, task.scored_rows)[0])
             action = sample[0]
         out = env.step(actor.to_wire(action), seen.box)
         conds.append(seen.cond.numpy().astype(np.float32))

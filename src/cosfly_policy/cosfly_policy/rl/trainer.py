@@ -6,7 +6,7 @@ Per iteration i:
    from (seed, i, group, member);
 3. group-relative advantages per group, broadcast over each trajectory's steps; any
    non-finite return or advantage skips the update with a log line;
-4. log-probs of the expert steps under the current policy (before any gradient step);
+4. old log-probs of every step from the first epoch's own forward passes (before any step);
 5. ``epochs`` passes of minibatched clipped-surrogate steps on the action expert, stopping
    early when the approx KL over the online steps of a minibatch exceeds ``kl_limit``;
 6. v += 1, log a JSONL row, checkpoint (safetensors) and redraw the curves.
@@ -35,12 +35,14 @@ from tqdm import tqdm
 from cosfly_policy.rl.actor import trainable_state
 from cosfly_policy.rl.config import RESUMABLE_CHANGES, RLConfig
 from cosfly_policy.rl.egfpo import egfpo_loss, gaussian_log_prob, group_advantages
+from cosfly_policy.rl.mining import FailureMiner
 from cosfly_policy.rl.rollout import RolloutTask, Trajectory, rollout_seed
 
 log = logging.getLogger("cosfly-rl")
 
 PLOTTED = (("return_mean", "return (online)"), ("sr", "success rate (online)"),
-           ("approx_kl", "approx KL (online)"), ("clip_fraction", "clip fraction"))  # fmt: skip
+           ("collision_rate", "collision rate (online)"), ("approx_kl", "approx KL (online)"),
+           ("clip_fraction", "clip fraction"))  # fmt: skip
 
 
 @dataclasses.dataclass
@@ -66,6 +68,12 @@ class EGFPOTrainer:
         self.actor = factory.build_actor()
         params = [p for p in self.actor.trainable().parameters() if p.requires_grad]
         self.optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=0.0)
+        self.group_starts: dict[int, str] = {}  # group -> start condition, this iteration
+        self.miner = FailureMiner([_episode_id(s, i) for i, s in enumerate(specs)], cfg.mining)
+        if cfg.mining_init:
+            n = self.miner.seed_from_results(cfg.mining_init)
+            log.info("failure mining: %d start conditions scored from %s (%d failures)",
+                     n, cfg.mining_init, sum(v > 0 for v in self.miner.scores.values()))  # fmt: skip
         self.version = 0
         self.iteration = 0  # the next iteration to run
         self.out = Path(cfg.out_dir)
@@ -77,15 +85,15 @@ class EGFPOTrainer:
     def tasks(self, iteration: int) -> list[RolloutTask]:
         cfg = self.cfg
         rng = np.random.default_rng([cfg.seed, iteration, 7919])
-        n = cfg.groups_per_iteration
-        picks = rng.choice(len(self.specs), size=n, replace=len(self.specs) < n)
+        picks = self.miner.pick(rng, cfg.groups_per_iteration)
+        self.group_starts = {g: self.miner.ids[idx] for g, idx in enumerate(picks)}
         out = []
         for g, idx in enumerate(picks):
             for m in range(cfg.k + 1):
                 out.append(RolloutTask(
                     spec=self.specs[int(idx)], iteration=iteration, group=g, member=m,
                     expert=m == cfg.k, seed=rollout_seed(cfg.seed, iteration, g, m),
-                    sigma=cfg.sigma,
+                    sigma=cfg.sigma, scored_rows=cfg.scored_rows,
                 ))  # fmt: skip
         return out
 
@@ -97,6 +105,7 @@ class EGFPOTrainer:
         result = self.pool.collect(self.tasks(i))
         t_collect = time.perf_counter() - t0
         trajs = result.trajectories
+        self.observe_failures(trajs)
         stats = self.update(trajs)
         t_update = time.perf_counter() - t0 - t_collect
         if not stats.skipped:
@@ -115,10 +124,13 @@ class EGFPOTrainer:
             "sr": _mean([float(t.success) for t in online]),
             "sr_expert": _mean([float(t.success) for t in expert]),
             "collisions": sum(t.collision for t in online),
+            "collision_rate": _mean([float(t.collision) for t in online]),
+            "starts": sorted({t.episode_id for t in online}),
             **dataclasses.asdict(stats),
             "collect_s": t_collect,
             "update_s": t_update,
             "rollouts_per_s": len(trajs) / max(t_collect, 1e-9),
+            "kl_limit": self.cfg.kl_limit,
         }
         self.iteration += 1
         with open(self.out / "log.jsonl", "a") as fh:
@@ -126,6 +138,14 @@ class EGFPOTrainer:
         if self.cfg.checkpoint_every and self.iteration % self.cfg.checkpoint_every == 0:
             self.save()
         return row
+
+    def observe_failures(self, trajs: list[Trajectory]) -> None:
+        groups: dict[int, list[Trajectory]] = defaultdict(list)
+        for t in trajs:
+            if not t.expert:
+                groups[t.group].append(t)
+        for g in sorted(groups):
+            self.miner.observe(self.group_starts[g], [t.success for t in groups[g]])
 
     def update(self, trajs: list[Trajectory]) -> UpdateStats:
         cfg = self.cfg
@@ -159,25 +179,39 @@ class EGFPOTrainer:
             torch.tensor([t.sigma for t in ordered]), torch.tensor(lengths)
         ).view(-1, 1, 1)
         logp_old = torch.from_numpy(np.concatenate([t.logp_old for t in ordered])).double()
-        with torch.no_grad():  # the anchor's log-probs under the policy before this update
-            if bool((~online).any()):
-                mu = self.actor.mean(cond[~online])
-                logp_old[~online] = gaussian_log_prob(
-                    actions[~online], mu, sigma[~online].to(mu.dtype)
+        stale = torch.repeat_interleave(
+            torch.tensor([not t.expert and t.version != self.version for t in ordered]),
+            torch.tensor(lengths),
+        )
+        n = adv.shape[0]
+        gen = torch.Generator().manual_seed(rollout_seed(cfg.seed, self.iteration, 2**31 - 1, 0))
+        batches = list(torch.randperm(n, generator=gen).split(cfg.minibatch))
+        # Old log-probs from the very forward pass the first gradient step makes (same weights,
+        # inputs, batch shapes, eval mode), so at lr 0 the ratio is exactly 1; the anchor has
+        # no behaviour log-prob at all. Only steps collected by an older version (a late Ray
+        # worker) keep the log-prob they were sampled with.
+        with torch.no_grad():
+            for mb in batches:
+                mu = self.actor.mean(cond[mb])
+                fresh = gaussian_log_prob(
+                    actions[mb], mu, sigma[mb].to(mu.dtype), cfg.scored_rows
                 ).double()
+                logp_old[mb] = torch.where(stale[mb], logp_old[mb], fresh)
         if not bool(torch.all(torch.isfinite(logp_old))):
             log.warning("iteration %d: non-finite log-probs; skipping the update", self.iteration)
             return UpdateStats(skipped=True, reason="non-finite log-probs")
 
         stats = UpdateStats()
-        n = adv.shape[0]
-        gen = torch.Generator().manual_seed(rollout_seed(cfg.seed, self.iteration, 2**31 - 1, 0))
         params = [p for p in self.actor.trainable().parameters() if p.requires_grad]
         kls, clips, losses = [], [], []
-        for _ in range(cfg.epochs):
-            for mb in torch.randperm(n, generator=gen).split(cfg.minibatch):
+        for epoch in range(cfg.epochs):
+            # Each epoch visits the same minibatches in a new order.
+            order = torch.randperm(len(batches), generator=gen) if epoch else range(len(batches))
+            for mb in (batches[int(j)] for j in order):
                 mu = self.actor.mean(cond[mb])
-                logp = gaussian_log_prob(actions[mb], mu, sigma[mb].to(mu.dtype)).double()
+                logp = gaussian_log_prob(
+                    actions[mb], mu, sigma[mb].to(mu.dtype), cfg.scored_rows
+                ).double()
                 out = egfpo_loss(logp, logp_old[mb], adv[mb], online[mb], cfg.egfpo())
                 kls.append(out.approx_kl)
                 if out.approx_kl > cfg.kl_limit:
@@ -231,7 +265,7 @@ class EGFPOTrainer:
         save_file(trainable_state(self.actor), str(path / "trainable.safetensors"))
         torch.save(self.optimizer.state_dict(), path / "optimizer.pt")
         state = {"iteration": self.iteration, "version": self.version,
-                 "config": dataclasses.asdict(self.cfg)}  # fmt: skip
+                 "config": dataclasses.asdict(self.cfg), "failure_scores": self.miner.state()}  # fmt: skip
         (path / "state.json").write_text(json.dumps(state, indent=2))
         tmp = self.out / "checkpoints" / "latest.json.tmp"
         tmp.write_text(json.dumps({"path": path.name}))
@@ -248,7 +282,9 @@ class EGFPOTrainer:
         path = self.out / "checkpoints" / json.loads(latest.read_text())["path"]
         state = json.loads((path / "state.json").read_text())
         saved, now = state["config"], dataclasses.asdict(self.cfg)
-        diffs = [k for k in now if k not in RESUMABLE_CHANGES and saved.get(k) != now[k]]
+        defaults = dataclasses.asdict(RLConfig())  # fields newer than the run: their defaults
+        diffs = [k for k in now
+                 if k not in RESUMABLE_CHANGES and saved.get(k, defaults[k]) != now[k]]  # fmt: skip
         if diffs:
             raise ValueError(
                 f"{path}: cannot resume, the config differs in "
@@ -258,8 +294,13 @@ class EGFPOTrainer:
         self.actor.load_trainable(load_file(str(path / "trainable.safetensors")), state["version"])
         self.optimizer.load_state_dict(torch.load(path / "optimizer.pt", weights_only=True))
         self.iteration, self.version = int(state["iteration"]), int(state["version"])
+        self.miner.load_state(state.get("failure_scores", self.miner.state()))
         log.info("resumed from %s (iteration %d, version %d)", path, self.iteration, self.version)
         return True
+
+
+def _episode_id(spec: Any, index: int) -> str:
+    return str(getattr(spec, "episode_id", "") or f"start-{index}")
 
 
 def _mean(values: list[float]) -> float:
@@ -290,8 +331,13 @@ def plot_curves(log_path: str | Path, png_path: str | Path) -> Path:
         values = [r.get(key, math.nan) for r in rows]
         ax.plot(its, values, marker="o")
         if key == "return_mean":
-            ax.plot(its, [r.get("return_expert", math.nan) for r in rows], "--", label="expert")
+            ax.plot(its, [r.get("return_expert", math.nan) for r in rows], "--", label="anchor")
             ax.legend()
+        if key == "approx_kl" and rows:
+            limit = rows[-1].get("kl_limit")
+            if limit:
+                ax.axhline(limit, color="grey", linestyle=":", label="KL limit")
+                ax.legend()
         ax.set_title(title)
         ax.set_xlabel("iteration")
     fig.tight_layout()
