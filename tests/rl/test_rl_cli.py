@@ -43,3 +43,22 @@ def test_bad_config_is_a_clear_error(tmp_path):
     cfg_file.write_text("k: 2\nsigma: 0.05\nray: local\n")
     cfg = rl_cli.build_config(str(cfg_file), ["k=3"], str(tmp_path / "out"))
     assert (cfg.k, cfg.sigma, cfg.ray, cfg.out_dir) == (3, 0.05, "local", str(tmp_path / "out"))
+
+
+def test_starts_from_several_families_and_grades():
+    cfg = rl_cli.build_config(None, ["suite=rl,train-sides", "split=rl-train,train-sides",
+                                     "difficulty=Hard,Medium"], None)  # fmt: skip
+    _, specs, pool = rl_cli.build_run(cfg, progress=False)
+    pool.close()
+    assert {s.suite for s in specs} == {"rl-train", "train-sides"}
+    assert {s.difficulty for s in specs} == {"Medium", "Hard"}
+    from cosfly_sim.suites import load_suite
+
+    expected = [e for e in load_suite("rl").split("rl-train") if e.difficulty != "Easy"]
+    assert [s.episode_id for s in specs if s.suite == "rl-train"] == [
+        e.episode_id for e in expected
+    ]
+    with pytest.raises(SystemExit, match="unknown grades"):
+        rl_cli.build_config(None, ["difficulty=Hardest"], None)
+    with pytest.raises(ValueError, match="of difficulty Easy"):
+        rl_cli.build_run(rl_cli.build_config(None, ["split=nowhere", "difficulty=Easy"], None))

@@ -7,6 +7,7 @@ Examples::
     cosfly-train rl --set ray=local --set workers=2          # rollouts on a local Ray
     cosfly-train rl --set ray=ray://head:10001 --set workers=16   # on a Ray cluster
     cosfly-train rl --set env=toy --set iterations=5          # no simulator (smoke test)
+    cosfly-train rl --set suite=rl,train-sides --set split=rl-train,train-sides  # two families
 
 On a cluster every node needs this workspace's environment (the same venv and sourced
 install as locally); workers import cosfly_policy and cosfly_sim.
@@ -87,14 +88,17 @@ def build_run(cfg: RLConfig, progress: bool = True):
 
         from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
 
-        try:
-            suite = load_suite(cfg.suite)
-        except FileNotFoundError as exc:
-            raise FileNotFoundError(
-                f"suite {cfg.suite!r} not found ({exc}); generate it with cosfly-suite or "
-                "set suite=PATH to a suite JSON file"
-            ) from exc
-        specs = suite.split(cfg.split) if cfg.split else list(suite.episodes)
+        specs = []
+        for name in _items(cfg.suite):
+            try:
+                suite = load_suite(name)
+            except FileNotFoundError as exc:
+                raise FileNotFoundError(
+                    f"suite {name!r} not found ({exc}); generate it with cosfly-suite or "
+                    "set suite=PATH to a suite JSON file"
+                ) from exc
+            splits = _items(cfg.split)
+            specs += [e for e in suite.episodes if not splits or e.suite in splits]
         if cfg.grades():
             specs = [s for s in specs if s.difficulty in cfg.grades()]
         if not specs:
@@ -115,6 +119,10 @@ def build_run(cfg: RLConfig, progress: bool = True):
         )  # fmt: skip
     pool = make_pool(factory, cfg.ray, cfg.workers, cfg.ray_num_cpus, cfg.worker_cpus, progress)
     return factory, specs, pool
+
+
+def _items(text: str) -> list[str]:
+    return [item.strip() for item in text.split(",") if item.strip()]
 
 
 def make_parser() -> argparse.ArgumentParser:

@@ -17,8 +17,8 @@ class RLConfig:
     model: str = "default"  # config of a "random" model: "default" or "tiny"
     flow_steps: int = 0  # Euler steps of the flow mean; 0 = the model's
     # --- episodes
-    suite: str = "rl"  # shipped suite name or a suite JSON path
-    split: str = "rl-train"  # EpisodeSpec.suite to draw start conditions from; "" = all
+    suite: str = "rl"  # shipped suite names or suite JSON paths, ','-separated
+    split: str = "rl-train"  # EpisodeSpec.suite values to draw starts from, ','; "" = all
     difficulty: str = ""  # ','-separated grades to keep (e.g. "Medium,Hard"); "" = all
     # --- failure mining (mining.py): the share of each iteration's groups drawn in
     # proportion to failure scores, seeded from a cosfly-closedloop --json result file
