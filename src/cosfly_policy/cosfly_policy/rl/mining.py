@@ -70,6 +70,3 @@ class FailureMiner:
 
     def load_state(self, scores: dict[str, float]) -> None:
         self.scores = {str(k): float(v) for k, v in scores.items()}
-
-    def hardest(self, n: int = 5) -> list[tuple[str, float]]:
-        return sorted(self.scores.items(), key=lambda kv: -kv[1])[:n]
