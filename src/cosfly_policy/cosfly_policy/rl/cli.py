@@ -26,7 +26,7 @@ from pathlib import Path
 
 import yaml
 
-from cosfly_policy.rl.config import RLConfig
+from cosfly_policy.rl.config import RLConfig, comma_list
 
 log = logging.getLogger("cosfly-rl")
 
@@ -88,8 +88,8 @@ def build_run(cfg: RLConfig, progress: bool = True):
 
         from cosfly_policy.models.cosfly_vla.configuration import CosFlyVLAConfig
 
-        specs = []
-        for name in _items(cfg.suite):
+        specs, splits = [], comma_list(cfg.split)
+        for name in comma_list(cfg.suite):
             try:
                 suite = load_suite(name)
             except FileNotFoundError as exc:
@@ -97,7 +97,6 @@ def build_run(cfg: RLConfig, progress: bool = True):
                     f"suite {name!r} not found ({exc}); generate it with cosfly-suite or "
                     "set suite=PATH to a suite JSON file"
                 ) from exc
-            splits = _items(cfg.split)
             specs += [e for e in suite.episodes if not splits or e.suite in splits]
         if cfg.grades():
             specs = [s for s in specs if s.difficulty in cfg.grades()]
@@ -119,10 +118,6 @@ def build_run(cfg: RLConfig, progress: bool = True):
         )  # fmt: skip
     pool = make_pool(factory, cfg.ray, cfg.workers, cfg.ray_num_cpus, cfg.worker_cpus, progress)
     return factory, specs, pool
-
-
-def _items(text: str) -> list[str]:
-    return [item.strip() for item in text.split(",") if item.strip()]
 
 
 def make_parser() -> argparse.ArgumentParser:

@@ -70,7 +70,7 @@ class RLConfig:
         )  # fmt: skip
 
     def grades(self) -> list[str]:
-        return [g.strip() for g in self.difficulty.split(",") if g.strip()]
+        return comma_list(self.difficulty)
 
     def validate(self) -> None:
         if self.env not in ("sim", "toy"):
@@ -104,6 +104,11 @@ class RLConfig:
             parse_view(self.view)  # a ValueError names the bad view
         if 0 < self.dual_clip <= 1:
             raise ValueError(f"dual_clip must be > 1 (or 0 for off), got {self.dual_clip}")
+
+
+def comma_list(text: str) -> list[str]:
+    """ "a, b,,c" -> ["a", "b", "c"] (the suite, split and difficulty fields)."""
+    return [item.strip() for item in text.split(",") if item.strip()]
 
 
 def correction_config(overrides: str):

@@ -124,15 +124,11 @@ def gaussian_log_prob(
     Returns (B,). Equals ``Normal(mean, sigma).log_prob(action)[:, :rows].sum((1, 2))``.
     The receding-horizon controller flies only row 0, so with ``rows=1`` the ratio and the
     KL see the noise that reached the world and none of the 7 rows that never did."""
-    if rows:
-        action, mean = action[:, :rows], mean[:, :rows]
-        if isinstance(sigma, torch.Tensor) and sigma.dim() == 3 and sigma.shape[1] > 1:
-            sigma = sigma[:, :rows]
     sigma = torch.as_tensor(sigma, dtype=mean.dtype, device=mean.device)
     z = (action - mean) / sigma
     per_dim = -0.5 * z * z - torch.log(sigma) - LOG_SQRT_2PI
     per_dim = per_dim.expand_as(mean) if per_dim.shape != mean.shape else per_dim
-    return per_dim.flatten(1).sum(1)
+    return (per_dim[:, :rows] if rows else per_dim).flatten(1).sum(1)
 
 
 def policy_ratio(logp_new: torch.Tensor, logp_old: torch.Tensor) -> torch.Tensor:

@@ -29,7 +29,9 @@ class FailureMiner:
         self.scores: dict[str, float] = {}
 
     def seed_from_results(self, path: str | Path) -> int:
-        """Scores from a closed-loop result file; returns how many ids it scored."""
+        """Scores from a closed-loop result file; returns how many ids it scored. (Read
+        here rather than with cosfly_eval.report.load_results: the policy package does not
+        import the evaluator above it.)"""
         try:
             doc = json.loads(Path(path).read_text())
             rows = doc["episodes"] if isinstance(doc, dict) else doc

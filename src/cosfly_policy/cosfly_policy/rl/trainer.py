@@ -68,8 +68,7 @@ class EGFPOTrainer:
         self.actor = factory.build_actor()
         params = [p for p in self.actor.trainable().parameters() if p.requires_grad]
         self.optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=0.0)
-        self.group_starts: dict[int, str] = {}  # group -> start condition, this iteration
-        self.miner = FailureMiner([_episode_id(s, i) for i, s in enumerate(specs)], cfg.mining)
+        self.miner = FailureMiner([str(s.episode_id) for s in specs], cfg.mining)
         if cfg.mining_init:
             n = self.miner.seed_from_results(cfg.mining_init)
             log.info("failure mining: %d start conditions scored from %s (%d failures)",
@@ -86,7 +85,6 @@ class EGFPOTrainer:
         cfg = self.cfg
         rng = np.random.default_rng([cfg.seed, iteration, 7919])
         picks = self.miner.pick(rng, cfg.groups_per_iteration)
-        self.group_starts = {g: self.miner.ids[idx] for g, idx in enumerate(picks)}
         out = []
         for g, idx in enumerate(picks):
             for m in range(cfg.k + 1):
@@ -145,7 +143,7 @@ class EGFPOTrainer:
             if not t.expert:
                 groups[t.group].append(t)
         for g in sorted(groups):
-            self.miner.observe(self.group_starts[g], [t.success for t in groups[g]])
+            self.miner.observe(groups[g][0].episode_id, [t.success for t in groups[g]])
 
     def update(self, trajs: list[Trajectory]) -> UpdateStats:
         cfg = self.cfg
@@ -297,10 +295,6 @@ class EGFPOTrainer:
         self.miner.load_state(state.get("failure_scores", self.miner.state()))
         log.info("resumed from %s (iteration %d, version %d)", path, self.iteration, self.version)
         return True
-
-
-def _episode_id(spec: Any, index: int) -> str:
-    return str(getattr(spec, "episode_id", "") or f"start-{index}")
 
 
 def _mean(values: list[float]) -> float:
