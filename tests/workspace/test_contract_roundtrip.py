@@ -81,8 +81,14 @@ def test_reset_service_round_trips_between_processes(echo_peer, ros_node):
     request = ResetEpisode.Request(
         suite="unseen-test", episode_id="unseen-test-0042", seed=4294967295
     )
-    future = client.call_async(request)
-    assert ros_node.spin_until(future.done, timeout=20)
+    # Fast DDS can report the service ready before the server has matched our reply reader,
+    # and an answer sent then is lost; so ask again (the peer's answer is idempotent).
+    for _ in range(6):
+        future = client.call_async(request)
+        if ros_node.spin_until(future.done, timeout=5):
+            break
+        client.remove_pending_request(future)
+    assert future.done(), "the echo peer never answered the reset request in 30 s"
     response = future.result()
     assert response.ok is True
     assert response.message == "unseen-test|4294967295"
