@@ -4,14 +4,16 @@ PyBullet maps a texture onto a box's faces in its own way and TinyRenderer does 
 texture coordinates, so buildings get their own visual mesh (walls and roof, no hidden
 floor): every wall samples the window atlas over as many window cells as fit its size
 (about one window per 3.5 m), and the roof samples a plain strip. TinyRenderer multiplies
-the greyscale atlas by the building colour. The atlas is generated once per process into
-a temporary folder; it is a pure function of the code, so frames stay deterministic.
+the greyscale atlas by the building colour. The atlas is a pure function of the code, so
+frames stay deterministic; it is written once into the temp folder under a name taken from
+its content and shared by every process.
 """
 
 from __future__ import annotations
 
-import atexit
-import shutil
+import hashlib
+import io
+import os
 import tempfile
 from pathlib import Path
 
@@ -37,14 +39,26 @@ def atlas_image() -> np.ndarray:
 
 
 def atlas_file() -> Path:
+    """The atlas as a PNG in the temp folder, named by its content, so that every process
+    (bridge, workers, tests) shares one file and a killed one leaves nothing behind."""
     global _ATLAS
     if _ATLAS is None:
         from PIL import Image
 
-        folder = Path(tempfile.mkdtemp(prefix="cosfly_textures_"))
-        atexit.register(shutil.rmtree, folder, True)
-        _ATLAS = folder / "facade_atlas.png"
-        Image.fromarray(atlas_image()).save(_ATLAS)
+        png = io.BytesIO()
+        Image.fromarray(atlas_image()).save(png, format="PNG")
+        data = png.getvalue()
+        path = (
+            Path(tempfile.gettempdir())
+            / f"cosfly_facade_atlas_{hashlib.sha256(data).hexdigest()[:16]}.png"
+        )
+        if not path.exists() or path.read_bytes() != data:
+            # Written beside its final name and renamed, so that a reader never sees half a file.
+            fd, partial = tempfile.mkstemp(prefix=path.stem, suffix=".part", dir=path.parent)
+            with os.fdopen(fd, "wb") as out:
+                out.write(data)
+            os.replace(partial, path)
+        _ATLAS = path
     return _ATLAS
 
 
